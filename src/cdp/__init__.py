@@ -1,0 +1,17 @@
+"""Causal Diffusion Policy on TorchRL."""
+from .config import CDPConfig
+from .policy import CausalDiffusionPolicy
+
+__version__ = "0.1.0"
+
+
+def __getattr__(name):
+    # The actor imports torchrl's env machinery; load it on first use.
+    if name == "CDPActor":
+        from .actor import CDPActor
+
+        return CDPActor
+    raise AttributeError(f"module 'cdp' has no attribute {name!r}")
+
+
+__all__ = ["CDPConfig", "CausalDiffusionPolicy", "CDPActor", "__version__"]

@@ -1,0 +1,239 @@
+"""CDPActor: the stateful actor that runs a CausalDiffusionPolicy in TorchRL envs and collectors.
+
+Like TorchRL's ``LSTMModule``, the actor reads its state at the root of the
+tensordict and writes the new state under ``"next"``; ``step_mdp`` carries
+it to the next step, ``make_tensordict_primer()`` gives the env the specs and
+zeros for it, and ``InitTracker``'s ``"is_init"`` says which envs were reset.
+
+Why not ``MultiStepActorWrapper``? It replays a chunk of actions, but keeps
+nothing else: the executed actions, each chunk's observation tokens and the
+per-layer K/V of the history, which CDP conditions on, would be lost at
+every step. CDPActor carries all of it in the tensordict.
+
+One env step, per env:
+
+- at a chunk boundary (``step % chunk == 0``) the current observation's
+  tokens become the observation of the history chunk that starts now;
+- if the queue is empty (``step % n_valid == 0``) an AR step runs, for those
+  envs only: the K/V cache drops its oldest ``n_valid`` slots, the chunks
+  executed since the last AR step are computed in the first denoising step,
+  and the ``n_valid`` new actions fill the queue;
+- the first queued action is executed and appended to the history.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import TensorDictPrimer
+
+from .policy import CausalDiffusionPolicy, observation_shapes
+
+__all__ = ["CDPActor", "STATE_KEYS", "exclude_state"]
+
+STATE_KEYS = ("action_history", "history_mask", "chunk_obs", "kv_cache", "action_queue", "step")
+
+
+def exclude_state(tensordict: TensorDictBase) -> TensorDictBase:
+    """The tensordict without the actor's ``"cdp"`` state, at the root and under ``"next"``.
+
+    Use it as a replay buffer transform or a collector ``postproc``; keep
+    the state by not applying it.
+    """
+    return tensordict.exclude("cdp", ("next", "cdp"))
+
+
+class _CDPPrimer(TensorDictPrimer):
+    """A primer that also checks, when it is attached to an env, that the env fits the policy."""
+
+    def __init__(self, primers, policy_keys, obs_shapes, obs_frames, action_dim, **kwargs):
+        super().__init__(primers, **kwargs)
+        self._policy_keys = policy_keys
+        self._obs_shapes = obs_shapes
+        self._obs_frames = obs_frames
+        self._action_dim = action_dim
+
+    def transform_output_spec(self, output_spec):
+        obs_spec = output_spec["full_observation_spec"]
+        found = observation_shapes(obs_spec, self._obs_frames, [k for k in self._policy_keys if k in obs_spec.keys(True, True)])
+        missing = [k for k in self._policy_keys if k not in found]
+        if missing:
+            raise KeyError(f"CDPActor: the env has no observation {missing} that the policy reads "
+                           f"(env observations: {list(obs_spec.keys(True, True))})")
+        for key, shape in found.items():
+            if tuple(shape) != tuple(self._obs_shapes[key]):
+                raise ValueError(f"CDPActor: env observation {key!r} has frames of shape {list(shape)}, "
+                                 f"the policy expects {list(self._obs_shapes[key])}")
+        return super().transform_output_spec(output_spec)
+
+    def transform_input_spec(self, input_spec):
+        action_spec = input_spec["full_action_spec"]
+        if "action" not in action_spec.keys():
+            raise KeyError(f"CDPActor: the env has no 'action' in its action spec ({list(action_spec.keys())})")
+        dim = action_spec["action"].shape[-1]
+        if dim != self._action_dim:
+            raise ValueError(f"CDPActor: the env's 'action' has {dim} dims, the policy acts in {self._action_dim}")
+        return super().transform_input_spec(input_spec)
+
+
+class CDPActor(TensorDictModuleBase):
+    """Runs a :class:`CausalDiffusionPolicy` step by step, with its state in the tensordict.
+
+    Args:
+        policy: the policy.
+        use_cache: keep the history's per-layer K/V in ``("cdp", "kv_cache")``
+            (the paper's cache sharing). ``False`` recomputes the history at
+            every denoising step; both give the same actions.
+        cache_dtype: dtype of the stored cache (``torch.bfloat16`` halves
+            its memory per collected frame, at the cost of exactness).
+
+    State keys (per env, all under ``"cdp"``): ``action_history`` [L, A]
+    normalised executed actions; ``history_mask`` [L]; ``chunk_obs``
+    [L/c, T_mem, D] each history chunk's observation tokens; ``kv_cache``
+    [layers, 2, H, L, d_head]; ``action_queue`` [n_valid, A], the current
+    chunk (entries ``step % n_valid`` onwards not executed yet); ``step`` [1].
+
+    Example:
+        >>> import torch
+        >>> from torchrl.envs import GymEnv, InitTracker, TransformedEnv, UnsqueezeTransform, CatFrames
+        >>> from torchrl.data import Bounded, Composite, Unbounded
+        >>> from tensordict import TensorDict
+        >>> from cdp import CDPConfig, CausalDiffusionPolicy, CDPActor
+        >>> cfg = CDPConfig(history=8, d_model=32, n_layers=2)
+        >>> policy = CausalDiffusionPolicy.from_specs(
+        ...     Composite(observation=Unbounded(shape=(2, 5))), Bounded(-1, 1, shape=(3,)), cfg).eval()
+        >>> actor = CDPActor(policy)
+        >>> td = actor.make_tensordict_primer().primers.zero()   # the state of a fresh env
+        >>> td.update({"observation": torch.randn(2, 5), "is_init": torch.ones(1, dtype=torch.bool)})
+        TensorDict(...)
+        >>> td = actor(td)
+        >>> td["action"].shape, td["next", "cdp", "step"]
+        (torch.Size([3]), tensor([1]))
+    """
+
+    def __init__(self, policy: CausalDiffusionPolicy, use_cache: bool = True, cache_dtype: torch.dtype | None = None):
+        super().__init__()
+        self.policy = policy
+        self.use_cache = use_cache
+        self.cache_dtype = cache_dtype
+        self.config = policy.config
+        self.n_tokens = policy.n_tokens
+        self.state_keys = [k for k in STATE_KEYS if use_cache or k != "kv_cache"]
+        state = [("cdp", k) for k in self.state_keys]
+        self.in_keys = [*policy.obs_keys, *state, "is_init"]
+        self.out_keys = ["action", *[("next", *k) for k in state]]
+
+    # -- specs ---------------------------------------------------------------
+    def state_specs(self) -> dict:
+        cfg, A = self.config, self.policy.action_dim
+        dtype = self.cache_dtype or torch.float32
+        specs = {
+            "action_history": Unbounded(shape=(cfg.history, A)),
+            "history_mask": Unbounded(shape=(cfg.history,), dtype=torch.bool),
+            "chunk_obs": Unbounded(shape=(cfg.n_chunks, self.n_tokens, cfg.d_model)),
+            "kv_cache": Unbounded(shape=(cfg.n_layers, 2, cfg.n_heads, cfg.history, cfg.d_head), dtype=dtype),
+            "action_queue": Unbounded(shape=(cfg.n_valid, A)),
+            "step": Unbounded(shape=(1,), dtype=torch.int64),
+        }
+        return {k: specs[k] for k in self.state_keys}
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The ``TensorDictPrimer`` that registers the state in the env's specs (zeros at reset).
+
+        Attaching it also checks that the env's observations and action fit the policy.
+        """
+        primers = Composite({"cdp": Composite(self.state_specs())})
+        return _CDPPrimer(primers, self.policy.obs_keys, self.policy.obs_shapes, self.config.obs_frames,
+                          self.policy.action_dim, expand_specs=True)
+
+    def bytes_per_frame(self) -> int:
+        """Bytes of ``"cdp"`` state one collected frame holds, at the root and under ``"next"``."""
+        one = sum(s.shape.numel() * torch.empty((), dtype=s.dtype).element_size() for s in self.state_specs().values())
+        return 2 * one
+
+    # -- stepping ------------------------------------------------------------
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        cfg = self.config
+        policy = self.policy
+        dev = policy.device
+        batch = tensordict.batch_size
+        flat = tensordict.reshape(-1) if len(batch) != 1 else tensordict
+        B = flat.batch_size[0]
+        state = self._read_state(flat, B, dev)
+        hist, mask, chunk_obs, queue, step = (state[k] for k in ("action_history", "history_mask", "chunk_obs",
+                                                                 "action_queue", "step"))
+        kv = state.get("kv_cache")
+        pos = step.squeeze(-1)                                                # (B,)
+        need_ar = pos.remainder(cfg.n_valid) == 0
+        at_chunk = pos.remainder(cfg.chunk) == 0
+        obs_tokens = None
+        if at_chunk.any():
+            idx = at_chunk.nonzero().squeeze(-1)
+            obs = flat.select(*policy.obs_keys)[idx].to(dev)
+            obs_tokens = torch.zeros(B, self.n_tokens, cfg.d_model, device=dev)
+            obs_tokens = obs_tokens.index_copy(0, idx, policy.encode(obs))    # (B, T_mem, D)
+        if need_ar.any():
+            idx = need_ar.nonzero().squeeze(-1)
+            queue, kv = self._ar_step(idx, obs_tokens, hist, mask, chunk_obs, pos, queue, kv)
+        action_n = queue[torch.arange(B, device=dev), pos.remainder(cfg.n_valid)]   # (B, A)
+        new = {
+            "action_history": torch.cat([hist[:, 1:], action_n[:, None]], dim=1),
+            "history_mask": torch.cat([mask[:, 1:], torch.ones_like(mask[:, :1])], dim=1),
+            "chunk_obs": chunk_obs,
+            "action_queue": queue,
+            "step": step + 1,
+        }
+        if cfg.history == 0:
+            new["action_history"], new["history_mask"] = hist, mask
+        elif obs_tokens is not None:
+            rolled = torch.cat([chunk_obs[:, 1:], obs_tokens[:, None]], dim=1)  # (B, L/c, T_mem, D)
+            new["chunk_obs"] = torch.where(at_chunk[:, None, None, None], rolled, chunk_obs)
+        if self.use_cache:
+            new["kv_cache"] = kv
+        action = policy.normalizer.unnormalize("action", action_n)
+        out = flat.empty()
+        out.set("action", action.to(flat.device) if flat.device is not None else action)
+        for key, value in new.items():
+            out.set(("next", "cdp", key), value)
+        out = out.reshape(batch) if len(batch) != 1 else out
+        return tensordict.update(out)
+
+    def _ar_step(self, idx, obs_tokens, hist, mask, chunk_obs, pos, queue, kv):
+        cfg = self.config
+        sampler = self.policy.sampler
+        past = None
+        if self.use_cache:
+            # The oldest n_valid slots leave the window; the newest are computed in the first step.
+            past = kv[idx][..., min(cfg.n_valid, cfg.history):, :].to(obs_tokens.dtype)
+        targets, new_kv = sampler.sample(obs_tokens[idx], hist[idx], mask[idx], chunk_obs[idx], pos[idx], past_kv=past)
+        queue = queue.index_copy(0, idx, targets[:, : cfg.n_valid])
+        if self.use_cache:
+            kv = kv.index_copy(0, idx, new_kv.to(kv.dtype))
+        return queue, kv
+
+    def _read_state(self, flat: TensorDictBase, B: int, dev) -> dict:
+        specs = self.state_specs()
+        state = {}
+        for key, spec in specs.items():
+            value = flat.get(("cdp", key), None)
+            if value is None:
+                raise KeyError(
+                    f"CDPActor: state ('cdp', {key!r}) is missing from the tensordict. Append "
+                    "actor.make_tensordict_primer() and InitTracker() to the env (or pass "
+                    "auto_register_policy_transforms=True to the collector)."
+                )
+            value = value.to(dev)
+            if tuple(value.shape[1:]) != tuple(spec.shape):
+                raise ValueError(f"CDPActor: state ('cdp', {key!r}) has shape {list(value.shape[1:])} per env, "
+                                 f"expected {list(spec.shape)}")
+            state[key] = value
+        is_init = flat.get("is_init", None)
+        if is_init is None:
+            raise KeyError("CDPActor: 'is_init' is missing; append torchrl.envs.InitTracker() to the env")
+        reset = is_init.to(dev).reshape(B)
+        if reset.any():
+            for key, value in state.items():
+                shape = (B,) + (1,) * (value.dim() - 1)
+                state[key] = torch.where(reset.view(shape), torch.zeros_like(value), value)
+        return state

@@ -1,0 +1,200 @@
+"""DDPM training noise and DDIM sampling over the causal action transformer.
+
+``NoiseSchedule`` is a compact, exact equivalent of diffusers'
+``DDPMScheduler.add_noise`` and ``DDIMScheduler.step`` (``squaredcos_cap_v2``
+betas, ``eta = 0``, ``timestep_spacing="leading"``, ``set_alpha_to_one``):
+``tests/test_diffusion.py`` checks it against diffusers to float precision.
+We keep our own because the denoising loop runs at batch 1 on a CPU, where
+diffusers' per-step bookkeeping (config lookups, output dataclasses, numpy
+timesteps) costs about as much as one of our small layers, and because it
+saves a heavy runtime dependency.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from .transformer import CausalActionTransformer
+
+__all__ = ["NoiseSchedule", "DiffusionSampler"]
+
+
+def _squaredcos_betas(n: int, max_beta: float = 0.999) -> torch.Tensor:
+    def alpha_bar(t):
+        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    return torch.tensor(
+        [min(1 - alpha_bar((i + 1) / n) / alpha_bar(i / n), max_beta) for i in range(n)],
+        dtype=torch.float32,
+    )
+
+
+class NoiseSchedule(nn.Module):
+    """The cosine ("squaredcos_cap_v2") schedule with DDPM noising and DDIM steps.
+
+    Example:
+        >>> import torch
+        >>> s = NoiseSchedule(num_train_timesteps=100, num_inference_steps=10)
+        >>> s.timesteps.tolist()
+        [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+        >>> x0 = torch.zeros(1, 4, 2)
+        >>> s.add_noise(x0, torch.ones_like(x0), torch.tensor([99])).abs().max() > 0.99
+        tensor(True)
+    """
+
+    def __init__(self, num_train_timesteps: int = 100, num_inference_steps: int = 10,
+                 prediction_type: str = "sample", clip_sample: bool = True):
+        super().__init__()
+        self.num_train_timesteps = num_train_timesteps
+        self.prediction_type = prediction_type
+        self.clip_sample = clip_sample
+        alphas_cumprod = torch.cumprod(1.0 - _squaredcos_betas(num_train_timesteps), dim=0)
+        self.register_buffer("alphas_cumprod", alphas_cumprod, persistent=False)
+        step_ratio = num_train_timesteps // num_inference_steps
+        timesteps = (torch.arange(num_inference_steps) * step_ratio).flip(0)
+        self.register_buffer("timesteps", timesteps, persistent=False)
+        # alpha_prev of each inference step; the last one steps to t = -1, alpha = 1.
+        prev = timesteps - step_ratio
+        alpha_prev = torch.where(prev >= 0, alphas_cumprod[prev.clamp(min=0)], torch.ones(()))
+        self.register_buffer("alphas_prev", alpha_prev, persistent=False)
+
+    def add_noise(self, x0, noise, timestep):
+        a = self.alphas_cumprod[timestep].view(-1, *([1] * (x0.dim() - 1)))
+        return a.sqrt() * x0 + (1 - a).sqrt() * noise
+
+    def step(self, model_output, index: int, x):
+        """One DDIM step (eta 0) from inference step ``index`` of ``timesteps``."""
+        a_t = self.alphas_cumprod[self.timesteps[index]]
+        a_prev = self.alphas_prev[index]
+        if self.prediction_type == "sample":
+            x0 = model_output
+            eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()
+        else:
+            eps = model_output
+            x0 = (x - (1 - a_t).sqrt() * eps) / a_t.sqrt()
+        if self.clip_sample:
+            x0 = x0.clamp(-1.0, 1.0)
+        return a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
+
+
+class DiffusionSampler(TensorDictModuleBase):
+    """Denoises the M targets with the causal action transformer.
+
+    As a ``TensorDictModule`` it reads the observation tokens and the actor's
+    history state (all optional but the tokens: a missing history is an
+    empty one) and writes the normalised targets to ``("cdp", "targets")``.
+    The actor calls :meth:`sample` on plain tensors instead.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from cdp import CDPConfig
+        >>> cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2)
+        >>> sampler = DiffusionSampler(action_dim=3, config=cfg).eval()
+        >>> td = TensorDict({("cdp", "obs_tokens"): torch.randn(5, 2, 32)}, batch_size=[5])
+        >>> sampler(td)["cdp", "targets"].shape
+        torch.Size([5, 6, 3])
+    """
+
+    in_keys = [("cdp", "obs_tokens"), ("cdp", "action_history"), ("cdp", "history_mask"),
+               ("cdp", "chunk_obs"), ("cdp", "step")]
+    out_keys = [("cdp", "targets")]
+
+    def __init__(self, action_dim: int, config):
+        super().__init__()
+        self.config = config
+        self.action_dim = action_dim
+        self.transformer = CausalActionTransformer(action_dim, config)
+        self.schedule = NoiseSchedule(config.num_train_timesteps, config.num_inference_steps,
+                                      config.prediction_type, config.clip_sample)
+
+    def loss(self, targets, obs_tokens, history, history_mask, history_obs_tokens, step,
+             generator=None):
+        """Diffusion loss of one batch, all in normalised space.
+
+        The history is perturbed with N(0, sigma^2) (the paper's Historical
+        Actions Re-Denoising), the cyclic embedding gets a random offset per
+        sample, the targets are noised at a random timestep.
+        """
+        cfg = self.config
+        B = targets.shape[0]
+        dev = targets.device
+        noise_h = torch.randn(history.shape, device=dev, generator=generator)
+        history = torch.where(history_mask[..., None], history + cfg.history_noise * noise_h, 0.0)
+        offset = torch.randint(0, cfg.cyclic_period, (B,), device=dev, generator=generator)
+        t = torch.randint(0, cfg.num_train_timesteps, (B,), device=dev, generator=generator)
+        noise = torch.randn(targets.shape, device=dev, generator=generator)
+        noisy = self.schedule.add_noise(targets, noise, t)
+        pred, _ = self.transformer(noisy, t, obs_tokens, history, history_mask, history_obs_tokens,
+                                   step, offset=offset)
+        goal = targets if cfg.prediction_type == "sample" else noise
+        return torch.nn.functional.mse_loss(pred, goal)
+
+    @torch.no_grad()
+    def sample(self, obs_tokens, history, history_mask, history_obs_tokens, step, noise=None,
+               past_kv=None, generator=None):
+        """K DDIM steps on the targets; returns ``(targets, kv)``.
+
+        Uncached (``past_kv=None``): every step recomputes the whole history.
+        Cached: ``past_kv`` (B, layers, 2, H, l, d) holds the K/V of the first
+        ``l`` history slots; the remaining ``L - l`` slots are computed once,
+        in the first step, alongside the targets (the paper's
+        ``(L-l+M) x (L+M)`` mask) and every later step attends to the full
+        cache. ``kv`` is the K/V of all L slots, for the next AR step.
+        """
+        cfg = self.config
+        B = obs_tokens.shape[0]
+        L = history_mask.shape[1]
+        if noise is None:
+            noise = torch.randn(B, cfg.horizon, self.action_dim, device=obs_tokens.device,
+                                dtype=obs_tokens.dtype, generator=generator)
+        x = noise
+        kv = past_kv
+        n_new = L if past_kv is None else L - past_kv.shape[-2]
+        if n_new % cfg.chunk:
+            raise ValueError(f"past_kv: the uncached history ({n_new} slots) must be whole chunks of {cfg.chunk}")
+        empty_hist = history[:, :0]
+        empty_obs = history_obs_tokens[:, :0]
+        for i in range(len(self.schedule.timesteps)):
+            t = self.schedule.timesteps[i].expand(B)
+            if past_kv is None:
+                pred, kv = self.transformer(x, t, obs_tokens, history, history_mask, history_obs_tokens, step)
+            elif i == 0:
+                pred, new = self.transformer(x, t, obs_tokens, history[:, L - n_new:], history_mask,
+                                             history_obs_tokens[:, (L - n_new) // cfg.chunk:], step,
+                                             past_kv=past_kv)
+                kv = torch.cat([past_kv, new], dim=-2)                        # (B, layers, 2, H, L, d)
+            else:
+                pred, _ = self.transformer(x, t, obs_tokens, empty_hist, history_mask, empty_obs, step,
+                                           past_kv=kv)
+            x = self.schedule.step(pred, i, x)
+        return x, kv
+
+    def empty_history(self, batch: int, n_tokens: int, device=None, dtype=torch.float32):
+        """The history of a fresh episode: nothing executed yet."""
+        cfg = self.config
+        return (
+            torch.zeros(batch, cfg.history, self.action_dim, device=device, dtype=dtype),
+            torch.zeros(batch, cfg.history, dtype=torch.bool, device=device),
+            torch.zeros(batch, cfg.n_chunks, n_tokens, cfg.d_model, device=device, dtype=dtype),
+            torch.zeros(batch, dtype=torch.long, device=device),
+        )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs_tokens = tensordict.get(("cdp", "obs_tokens"))
+        batch = obs_tokens.shape[:-2]
+        flat = obs_tokens.reshape(-1, *obs_tokens.shape[-2:])
+        B = flat.shape[0]
+        defaults = self.empty_history(B, flat.shape[-2], flat.device, flat.dtype)
+        state = []
+        for key, default in zip(self.in_keys[1:], defaults):
+            value = tensordict.get(key, None)
+            state.append(default if value is None else value.reshape(B, *default.shape[1:]))
+        history, mask, chunk_obs, step = state
+        targets, _ = self.sample(flat, history, mask, chunk_obs, step)
+        tensordict.set(self.out_keys[0], targets.reshape(*batch, *targets.shape[1:]))
+        return tensordict

@@ -1,0 +1,327 @@
+"""CausalDiffusionPolicy: encoder -> sampler, with its normaliser, loss and checkpoint."""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.data import Composite
+
+from .config import CDPConfig
+from .modules.diffusion import DiffusionSampler
+from .modules.encoders import ENCODERS, frame_kind
+from .normalizer import Normalizer, key_name
+
+__all__ = ["CausalDiffusionPolicy", "observation_shapes"]
+
+CHECKPOINT_FORMAT = "cdp.CausalDiffusionPolicy"
+CHECKPOINT_VERSION = 1
+ACTION = "action"
+# Keys an env may carry that are not observations for the policy.
+_NOT_OBSERVATIONS = {"is_init", "step_count", "success", "done", "terminated", "truncated", "reward"}
+
+
+def observation_shapes(observation_spec: Composite, obs_frames: int, keys=None) -> dict:
+    """Frame shape of each observation key of a spec (its leading dim must be ``obs_frames``).
+
+    Keys default to every float or uint8 leaf outside ``"cdp"`` that is not
+    bookkeeping (``is_init``, ``step_count``, ``success``, ...).
+    """
+    batch = len(observation_spec.shape)
+    if keys is None:
+        keys = []
+        for key in observation_spec.keys(True, True):
+            top = key[0] if isinstance(key, tuple) else key
+            leaf = key[-1] if isinstance(key, tuple) else key
+            dtype = observation_spec[key].dtype
+            if top == "cdp" or leaf in _NOT_OBSERVATIONS:
+                continue
+            if dtype.is_floating_point or dtype == torch.uint8:
+                keys.append(key)
+        if not keys:
+            raise ValueError(f"the observation spec has no float or uint8 observation: {list(observation_spec.keys(True, True))}")
+    shapes = {}
+    for key in keys:
+        if key not in observation_spec.keys(True, True):
+            raise KeyError(f"observation key {key!r} is not in the observation spec "
+                           f"(it has {list(observation_spec.keys(True, True))})")
+        shape = tuple(observation_spec[key].shape[batch:])
+        if len(shape) < 2 or shape[0] != obs_frames:
+            raise ValueError(
+                f"observation {key!r} has shape {list(shape)}: the policy needs a leading frame dim of "
+                f"obs_frames={obs_frames}, e.g. [{obs_frames}, ...]. Stack frames with "
+                f"cdp.envs.FrameStack(keys, {obs_frames}) (or make_env, which does it)."
+            )
+        frame_kind(shape[1:])
+        shapes[key] = shape[1:]
+    return shapes
+
+
+class CausalDiffusionPolicy(TensorDictSequential):
+    """A Causal Diffusion Policy: ``encoder -> DiffusionSampler``.
+
+    Called on a tensordict with the observation keys (and, optionally, the
+    actor's ``"cdp"`` history state), it writes ``("cdp", "obs_tokens")``,
+    the normalised targets ``("cdp", "targets")`` and the ``n_valid``
+    actions to execute, ``"action_chunk"``, in env units. Low-dimensional
+    observations and actions are normalised to [-1, 1] by
+    :attr:`normalizer`, stored with the weights.
+
+    Args:
+        encoder: a ``TensorDictModule`` writing ``("cdp", "obs_tokens")``.
+        action_dim: A.
+        config: the :class:`CDPConfig`.
+        obs_shapes: frame shape of each observation key the encoder reads;
+            the vectors among them are normalised.
+
+    Example:
+        >>> import torch
+        >>> from torchrl.data import Bounded, Composite, Unbounded
+        >>> from cdp import CDPConfig, CausalDiffusionPolicy
+        >>> obs_spec = Composite(observation=Unbounded(shape=(2, 39)))
+        >>> act_spec = Bounded(-1, 1, shape=(4,))
+        >>> cfg = CDPConfig(history=8, d_model=64, n_layers=2)
+        >>> policy = CausalDiffusionPolicy.from_specs(obs_spec, act_spec, cfg).eval()
+        >>> from tensordict import TensorDict
+        >>> td = policy(TensorDict(observation=torch.randn(3, 2, 39), batch_size=[3]))
+        >>> td["action_chunk"].shape
+        torch.Size([3, 8, 4])
+    """
+
+    def __init__(self, encoder, action_dim: int, config: CDPConfig, obs_shapes: dict):
+        if not isinstance(config, CDPConfig):
+            raise TypeError(f"config must be a CDPConfig, got {type(config).__name__}")
+        missing = [k for k in encoder.in_keys if k not in obs_shapes]
+        if missing:
+            raise ValueError(f"obs_shapes has no frame shape for the encoder's keys {missing}")
+        sampler = DiffusionSampler(action_dim, config)
+        super().__init__(encoder, sampler)
+        self.config = config
+        self.action_dim = action_dim
+        self.obs_shapes = {k: tuple(obs_shapes[k]) for k in encoder.in_keys}
+        self.state_keys = [k for k, s in self.obs_shapes.items() if len(s) == 1]
+        dims = {ACTION: action_dim, **{k: self.obs_shapes[k][0] for k in self.state_keys}}
+        self.normalizer = Normalizer([ACTION, *self.state_keys], dims)
+
+    # -- parts ---------------------------------------------------------------
+    @property
+    def encoder(self):
+        return self.module[0]
+
+    @property
+    def sampler(self) -> DiffusionSampler:
+        return self.module[1]
+
+    @property
+    def obs_keys(self) -> list:
+        return list(self.encoder.in_keys)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    @property
+    def n_tokens(self) -> int:
+        """Observation tokens per step, T_mem."""
+        n = getattr(self.encoder, "n_tokens", None)
+        if n is None:
+            td = self.example_observation(1)
+            n = self.encoder(td)[("cdp", "obs_tokens")].shape[-2]
+        return int(n)
+
+    def example_observation(self, batch: int = 1) -> TensorDict:
+        """Zeros with every observation key, for dry runs."""
+        T = self.config.obs_frames
+        return TensorDict({k: torch.zeros(batch, T, *s, device=self.device) for k, s in self.obs_shapes.items()},
+                          batch_size=[batch])
+
+    # -- construction --------------------------------------------------------
+    @classmethod
+    def from_specs(cls, observation_spec: Composite, action_spec, config: CDPConfig | None = None,
+                   encoder=None, obs_keys=None) -> "CausalDiffusionPolicy":
+        """Build a policy for an env's specs, picking the encoder by the observation shapes.
+
+        A point cloud anywhere gives a :class:`PointCloudEncoder`, else an
+        image gives an :class:`ImageEncoder`, else a :class:`StateEncoder`;
+        all the keys go to that one encoder, the richest key first. Pass
+        ``encoder`` to use your own. The action normaliser starts from the
+        action spec's bounds when they are finite (identity otherwise), so a
+        fresh policy can act.
+        """
+        config = config or CDPConfig()
+        if isinstance(action_spec, Composite):
+            action_spec = action_spec[ACTION]
+        action_dim = int(action_spec.shape[-1])
+        if encoder is not None:
+            keys = list(encoder.in_keys) if obs_keys is None else obs_keys
+            shapes = observation_shapes(observation_spec, config.obs_frames, keys)
+        else:
+            shapes = observation_shapes(observation_spec, config.obs_frames, obs_keys)
+            rank = {"point_cloud": 0, "image": 1, "state": 2}
+            kinds = {k: frame_kind(s) for k, s in shapes.items()}
+            order = sorted(shapes, key=lambda k: rank[kinds[k]])
+            encoder = ENCODERS[kinds[order[0]]]({k: shapes[k] for k in order}, config.d_model, config.obs_frames)
+        policy = cls(encoder, action_dim, config, shapes)
+        low = getattr(getattr(action_spec, "space", None), "low", None)
+        high = getattr(getattr(action_spec, "space", None), "high", None)
+        if low is not None and high is not None:
+            low = low.reshape(-1, action_dim)[0]
+            high = high.reshape(-1, action_dim)[0]
+            if torch.isfinite(low).all() and torch.isfinite(high).all():
+                policy.normalizer.set_range(ACTION, low, high)
+        return policy
+
+    # -- inference -----------------------------------------------------------
+    def normalized_observation(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """A new tensordict holding the observation keys, the vectors normalised."""
+        present = set(tensordict.keys(True, True))
+        missing = [k for k in self.obs_keys if k not in present]
+        if missing:
+            raise KeyError(f"observation key(s) {missing} missing from the tensordict "
+                           f"(the policy reads {self.obs_keys}; it has {sorted(map(str, present))})")
+        obs = tensordict.select(*self.obs_keys)
+        for key in self.state_keys:
+            obs.set(key, self.normalizer.normalize(key, obs.get(key)))
+        return obs
+
+    def encode(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Observation tokens ``[*batch, T_mem, D]`` of a tensordict of observations."""
+        return self.encoder(self.normalized_observation(tensordict)).get(("cdp", "obs_tokens"))
+
+    def forward(self, tensordict: TensorDictBase, **kwargs) -> TensorDictBase:
+        work = self.normalized_observation(tensordict)
+        for key in self.sampler.in_keys[1:]:
+            value = tensordict.get(key, None)
+            if value is not None:
+                work.set(key, value)
+        work = super().forward(work, **kwargs)
+        targets = work.get(("cdp", "targets"))
+        tensordict.set(("cdp", "obs_tokens"), work.get(("cdp", "obs_tokens")))
+        tensordict.set(("cdp", "targets"), targets)
+        tensordict.set("action_chunk", self.normalizer.unnormalize(ACTION, targets[..., : self.config.n_valid, :]))
+        return tensordict
+
+    # -- training ------------------------------------------------------------
+    def loss(self, batch: TensorDictBase, generator=None) -> TensorDict:
+        """The diffusion loss of a batch of training windows (see :mod:`cdp.data`).
+
+        ``batch`` holds, per sample: the observation keys ``[T_o, ...]`` at
+        the first target; ``"action"`` ``[M, A]`` the targets;
+        ``("history", "action")`` ``[L, A]``, ``("history", "mask")`` ``[L]``
+        and ``("history", "obs")`` (the observation keys, ``[L/c, T_o, ...]``)
+        for the history; ``"step"`` the env step of the first target.
+        Returns a tensordict with ``"loss"``.
+        """
+        cfg = self.config
+        B = batch.batch_size[0]
+        targets = batch.get(ACTION)
+        if targets.shape[1:] != (cfg.horizon, self.action_dim):
+            raise ValueError(f"batch 'action': expected shape [B, {cfg.horizon}, {self.action_dim}] "
+                             f"(M targets of A), got {list(targets.shape)}")
+        targets = self.normalizer.normalize(ACTION, targets)
+        obs_tokens = self.encode(batch)
+        if cfg.history:
+            history = self.normalizer.normalize(ACTION, batch.get(("history", ACTION)))
+            mask = batch.get(("history", "mask"))
+            if history.shape[1:] != (cfg.history, self.action_dim) or mask.shape[1:] != (cfg.history,):
+                raise ValueError(f"batch ('history', 'action') / ('history', 'mask'): expected shapes "
+                                 f"[B, {cfg.history}, {self.action_dim}] / [B, {cfg.history}], got "
+                                 f"{list(history.shape)} / {list(mask.shape)}")
+            history_obs = self.encode(batch.get(("history", "obs")))          # (B, L/c, T_mem, D)
+        else:
+            history = targets.new_zeros(B, 0, self.action_dim)
+            mask = torch.zeros(B, 0, dtype=torch.bool, device=targets.device)
+            history_obs = obs_tokens.new_zeros(B, 0, *obs_tokens.shape[1:])
+        step = batch.get("step").reshape(B).long()
+        loss = self.sampler.loss(targets, obs_tokens, history, mask, history_obs, step, generator=generator)
+        return TensorDict(loss=loss)
+
+    # -- checkpoints ---------------------------------------------------------
+    def payload(self) -> dict:
+        """Config, encoder recipe, normaliser and weights, as plain types for ``torch.save``."""
+        enc = self.encoder
+        recipe = None
+        if type(enc).__name__ in {c.__name__ for c in ENCODERS.values()} and hasattr(enc, "build_kwargs"):
+            recipe = {"class": type(enc).__name__, "kwargs": enc.build_kwargs()}
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "config": self.config.to_dict(),
+            "action_dim": self.action_dim,
+            "obs_shapes": [[list(k) if isinstance(k, tuple) else k, list(s)] for k, s in self.obs_shapes.items()],
+            "encoder": recipe,
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+        }
+
+    def save(self, path) -> None:
+        """Write the policy to ``path`` atomically (a temporary file, then a rename)."""
+        atomic_save(self.payload(), path)
+
+    @classmethod
+    def from_payload(cls, payload: dict, config: CDPConfig | None = None, encoder=None, source="checkpoint"):
+        if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{source} is not a cdp policy checkpoint (no '{CHECKPOINT_FORMAT}' header)")
+        saved = CDPConfig.from_dict(payload["config"])
+        if config is not None and config != saved:
+            diffs = [f"{k}: file {v!r}, given {getattr(config, k)!r}" for k, v in saved.to_dict().items()
+                     if getattr(config, k) != v]
+            raise ValueError(f"{source} was saved with a different config ({'; '.join(diffs)})")
+        shapes = {tuple(k) if isinstance(k, list) else k: tuple(s) for k, s in payload["obs_shapes"]}
+        if encoder is None:
+            recipe = payload["encoder"]
+            if recipe is None:
+                raise ValueError(f"{source} was saved with a custom encoder: pass encoder=... to load it")
+            kwargs = dict(recipe["kwargs"])
+            kwargs["shapes"] = {tuple(k) if isinstance(k, list) else k: tuple(s) for k, s in kwargs["shapes"]}
+            encoder = {c.__name__: c for c in ENCODERS.values()}[recipe["class"]](**kwargs)
+        policy = cls(encoder, payload["action_dim"], saved, shapes)
+        try:
+            policy.load_state_dict(payload["state_dict"])
+        except RuntimeError as err:
+            first = str(err).strip().splitlines()[0]
+            raise ValueError(f"{source}: the weights do not fit this policy ({first})") from None
+        return policy
+
+    @classmethod
+    def load(cls, path, config: CDPConfig | None = None, encoder=None, map_location="cpu") -> "CausalDiffusionPolicy":
+        """Load a policy saved by :meth:`save` (or a training checkpoint).
+
+        ``config``, when given, must equal the saved one; ``encoder`` is
+        needed only for a policy built with a custom encoder.
+        """
+        payload = read_checkpoint(path, map_location)
+        if isinstance(payload, dict) and "policy" in payload and "format" not in payload:
+            payload = payload["policy"]
+        return cls.from_payload(payload, config, encoder, source=str(path))
+
+
+def read_checkpoint(path, map_location="cpu") -> dict:
+    """``torch.load(weights_only=True)`` with errors that name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # torch raises many kinds for a bad file
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"{path} is not a readable cdp checkpoint ({reason[:200]})") from None
+
+
+def atomic_save(obj, path) -> None:
+    """``torch.save`` to a temporary file beside ``path``, then rename it into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
