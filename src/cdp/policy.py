@@ -12,8 +12,8 @@ from torchrl.data import Composite
 
 from .config import CDPConfig
 from .modules.diffusion import DiffusionSampler
-from .modules.encoders import ENCODERS, frame_kind
-from .normalizer import Normalizer, key_name
+from .modules.encoders import ENCODERS, check_observation, frame_kind
+from .normalizer import Normalizer
 
 __all__ = ["CausalDiffusionPolicy", "observation_shapes"]
 
@@ -184,7 +184,9 @@ class CausalDiffusionPolicy(TensorDictSequential):
                            f"(the policy reads {self.obs_keys}; it has {sorted(map(str, present))})")
         obs = tensordict.select(*self.obs_keys)
         for key in self.state_keys:
-            obs.set(key, self.normalizer.normalize(key, obs.get(key)))
+            x = obs.get(key)
+            check_observation(key, x, self.obs_shapes[key], self.config.obs_frames)
+            obs.set(key, self.normalizer.normalize(key, x))
         return obs
 
     def encode(self, tensordict: TensorDictBase) -> torch.Tensor:

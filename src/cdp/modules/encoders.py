@@ -38,6 +38,17 @@ def frame_kind(frame_shape) -> str:
     )
 
 
+def check_observation(key, x, frame_shape, obs_frames):
+    """Raise a ValueError naming ``key`` unless ``x`` is ``[..., obs_frames, *frame_shape]``."""
+    n = len(frame_shape)
+    if x.dim() < n + 1 or tuple(x.shape[-n:]) != tuple(frame_shape) or x.shape[-n - 1] != obs_frames:
+        raise ValueError(
+            f"observation {key!r}: expected shape [..., {obs_frames}, "
+            f"{', '.join(map(str, frame_shape))}] ({obs_frames} frames of {list(frame_shape)}), "
+            f"got {list(x.shape)}"
+        )
+
+
 class _StateNet(nn.Module):
     def __init__(self, dim: int, out: int = 128):
         super().__init__()
@@ -134,13 +145,8 @@ class _FrameTokenizer(nn.Module):
     def forward(self, *observations):
         feats, batch = [], None
         for key, shape, net, x in zip(self.keys, self.shapes, self.nets, observations):
+            check_observation(key, x, shape, self.obs_frames)
             n = len(shape)
-            if tuple(x.shape[-n:]) != tuple(shape) or x.dim() < n + 1 or x.shape[-n - 1] != self.obs_frames:
-                raise ValueError(
-                    f"observation {key!r}: expected shape [..., {self.obs_frames}, "
-                    f"{', '.join(map(str, shape))}] ({self.obs_frames} frames of {list(shape)}), "
-                    f"got {list(x.shape)}"
-                )
             lead = x.shape[:-n]                                               # (*batch, T_o)
             if batch is not None and lead != batch:
                 raise ValueError(f"observation {key!r}: batch shape {list(lead)} differs from "

@@ -208,6 +208,22 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)                      # (N, D)
 
 
+def cyclic_sinusoids(period: int, dim: int) -> torch.Tensor:
+    """A (period, dim) table of sinusoids whose frequencies divide the period.
+
+    Every frequency completes whole cycles over the period, so the table is
+    cyclic, and the dot product of two rows depends only on their distance
+    mod the period: relative position is readable from the first step of
+    training, which matters because the random cyclic offset leaves nothing
+    else to tell a target its place in the chunk.
+    """
+    pos = torch.arange(period, dtype=torch.float32)[:, None]                  # (P, 1)
+    k = 1 + torch.arange(dim // 2) % max(1, period // 2)                      # (D/2,)
+    phase = torch.arange(dim // 2) // max(1, period // 2)                     # repeats get a shifted phase
+    angle = 2 * math.pi * pos * k / period + phase * (math.pi / 4)            # (P, D/2)
+    return torch.cat([angle.sin(), angle.cos()], dim=1)                       # (P, D)
+
+
 class CausalActionTransformer(nn.Module):
     """P causal action blocks over ``[history, targets]`` with a cyclic temporal embedding.
 
@@ -239,7 +255,7 @@ class CausalActionTransformer(nn.Module):
         D = config.d_model
         self.config = config
         self.action_in = nn.Linear(action_dim, D)
-        self.temporal_embedding = nn.Parameter(torch.randn(config.cyclic_period, D) * 0.02)
+        self.temporal_embedding = nn.Parameter(cyclic_sinusoids(config.cyclic_period, D))
         self.timestep_embedding = nn.Sequential(
             SinusoidalEmbedding(D), nn.Linear(D, 4 * D), nn.Mish(), nn.Linear(4 * D, D)
         )

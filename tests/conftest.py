@@ -1,0 +1,16 @@
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest
+import torch
+
+from cdp import CDPConfig
+
+torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+
+
+@pytest.fixture
+def small_config():
+    return CDPConfig(history=8, n_valid=4, n_redundant=2, chunk=4, d_model=32, n_layers=2, n_heads=4,
+                     cyclic_period=16, dropout=0.0, num_inference_steps=5)

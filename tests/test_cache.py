@@ -1,0 +1,83 @@
+"""The exact cache: cached and uncached sampling give the same actions over AR steps."""
+import pytest
+import torch
+
+from cdp import CDPConfig
+from cdp.modules import DiffusionSampler
+
+
+def trained_looking(sampler):
+    """Weights of a trained scale: at init (std 0.02) the output barely depends on anything."""
+    with torch.no_grad():
+        for p in sampler.parameters():
+            if p.dim() > 1:
+                p.normal_(0, 0.3 / p.shape[1] ** 0.5 * 3)
+    return sampler
+
+
+def run_ar_steps(sampler, cfg, n_ar, use_cache, seed=0, B=3, A=3, T_mem=2):
+    """Drive the sampler as the actor does: history rolls by n_valid per AR step."""
+    g = torch.Generator().manual_seed(seed)
+    L, c = cfg.history, cfg.chunk
+    history = torch.zeros(B, L, A)
+    mask = torch.zeros(B, L, dtype=torch.bool)
+    chunk_obs = torch.zeros(B, L // c, T_mem, cfg.d_model)
+    kv = torch.zeros(B, cfg.n_layers, 2, cfg.n_heads, L, cfg.d_head)
+    outputs = []
+    for k in range(n_ar):
+        step = torch.full((B,), k * cfg.n_valid, dtype=torch.long)
+        obs = torch.randn(B, T_mem, cfg.d_model, generator=g)
+        noise = torch.randn(B, cfg.horizon, A, generator=g)
+        past = kv[..., min(cfg.n_valid, L):, :] if use_cache else None
+        targets, new_kv = sampler.sample(obs, history, mask, chunk_obs, step, noise=noise, past_kv=past)
+        outputs.append(targets)
+        if use_cache:
+            kv = new_kv
+        executed = targets[:, : cfg.n_valid]
+        # The executed chunks enter the history with the observations seen at their first actions.
+        new_obs = [obs] + [torch.randn(B, T_mem, cfg.d_model, generator=g) for _ in range(cfg.n_valid // c - 1)]
+        history = torch.cat([history, executed], 1)[:, -L:] if L else history
+        mask = torch.cat([mask, torch.ones(B, cfg.n_valid, dtype=torch.bool)], 1)[:, -L:] if L else mask
+        if L:
+            chunk_obs = torch.cat([chunk_obs, torch.stack(new_obs, 1)], 1)[:, -(L // c):]
+    return outputs, mask
+
+
+@pytest.mark.parametrize("history,chunk,n_valid", [(8, 2, 4), (8, 4, 4), (12, 4, 8), (4, 4, 8), (0, 4, 4)])
+def test_cached_equals_uncached(history, chunk, n_valid):
+    cfg = CDPConfig(history=history, chunk=chunk, n_valid=n_valid, n_redundant=2, d_model=32, n_layers=3,
+                    n_heads=4, cyclic_period=32, num_inference_steps=6)
+    torch.manual_seed(0)
+    sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
+    n_ar = 5
+    cached, mask = run_ar_steps(sampler, cfg, n_ar, use_cache=True)
+    uncached, _ = run_ar_steps(sampler, cfg, n_ar, use_cache=False)
+    if history:
+        assert mask.all(), "the history must have filled up within the run"
+    for k, (a, b) in enumerate(zip(cached, uncached)):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=f"AR step {k}")
+
+
+def test_history_changes_the_actions():
+    """A cache that silently ignored the history would pass the test above; this one would not."""
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, cyclic_period=16,
+                    num_inference_steps=4)
+    torch.manual_seed(0)
+    sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
+    B = 2
+    obs, noise = torch.randn(B, 2, 32), torch.randn(B, 6, 3)
+    chunk_obs = torch.randn(B, 2, 2, 32)
+    step = torch.full((B,), 8)
+    full = torch.ones(B, 8, dtype=torch.bool)
+    a, _ = sampler.sample(obs, torch.randn(B, 8, 3), full, chunk_obs, step, noise=noise)
+    b, _ = sampler.sample(obs, torch.randn(B, 8, 3), full, chunk_obs, step, noise=noise)
+    assert (a - b).abs().max() > 1e-2
+    # ...while an empty slot's content must not matter at all.
+    h = torch.randn(B, 8, 3)
+    half = full.clone()
+    half[:, :4] = False
+    h2 = h.clone()
+    h2[:, :4] = 100.0
+    c, _ = sampler.sample(obs, h, half, chunk_obs, step, noise=noise)
+    d, _ = sampler.sample(obs, h2, half, chunk_obs, step, noise=noise)
+    torch.testing.assert_close(c, d, atol=1e-6, rtol=0)
