@@ -26,3 +26,13 @@ def window_batch(cfg, obs_shapes, action_dim, B, generator=None, obs_dtype=torch
     }, batch_size=[B])
     td["step"] = torch.randint(0, 100, (B,), generator=g)
     return td
+
+
+def make_pendulum(max_steps=50, frames=2):
+    """A cheap TorchRL env with a frame-stacked state: Pendulum, cut at ``max_steps``."""
+    from torchrl.envs import Compose, GymEnv, InitTracker, StepCounter, TransformedEnv
+
+    from cdp.envs.transforms import FrameStack
+
+    return TransformedEnv(GymEnv("Pendulum-v1"),
+                          Compose(FrameStack({"observation": (3,)}, frames), StepCounter(max_steps), InitTracker()))

@@ -1,0 +1,158 @@
+"""CDPActor in TorchRL envs, collectors and replay buffers."""
+import functools
+
+import pytest
+import torch
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.envs import ParallelEnv, SerialEnv
+
+from cdp import CDPActor, CDPConfig, CausalDiffusionPolicy
+from cdp.data import state_free_replay_buffer
+
+from helpers import make_pendulum
+
+MAX_STEPS = (7, 11, 13)
+
+
+@pytest.fixture
+def config():
+    return CDPConfig(history=8, n_valid=4, n_redundant=2, chunk=2, d_model=32, n_layers=2, cyclic_period=16,
+                     num_inference_steps=3, dropout=0.0)
+
+
+@pytest.fixture
+def policy(config):
+    torch.manual_seed(0)
+    env = make_pendulum()
+    return CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, config).eval()
+
+
+def batched(kind):
+    fns = [functools.partial(make_pendulum, m) for m in MAX_STEPS]
+    return SerialEnv(3, fns) if kind == "serial" else ParallelEnv(3, fns, mp_start_method="fork")
+
+
+def collect(env, actor, frames, seed=0, **kwargs):
+    env.set_seed(seed)
+    torch.manual_seed(seed)
+    collector = Collector(env, actor, frames_per_batch=frames, total_frames=frames,
+                          auto_register_policy_transforms=True, **kwargs)
+    data = next(iter(collector))
+    collector.shutdown()
+    return data
+
+
+def check_trajectories(data, actor, config):
+    """Per env: state flows, resets clear, replanning follows the env's own queue, actions follow the queue."""
+    unnorm = functools.partial(actor.policy.normalizer.unnormalize, "action")
+    n_envs, T = data.batch_size
+    resets_seen = 0
+    for e in range(n_envs):
+        d = data[e]
+        step = d["cdp", "step"].squeeze(-1)
+        next_step = d["next", "cdp", "step"].squeeze(-1)
+        is_init = d["is_init"].squeeze(-1)
+        for t in range(T):
+            if is_init[t]:
+                resets_seen += t > 0
+                assert step[t] == 0 and not d["cdp", "history_mask"][t].any()
+                assert next_step[t] == 1 and d["next", "cdp", "history_mask"][t].sum() == 1
+            else:
+                # step_mdp carried the state from the previous frame.
+                for key in ("action_history", "history_mask", "chunk_obs", "action_queue", "step", "kv_cache"):
+                    assert torch.equal(d["cdp", key][t], d["next", "cdp", key][t - 1]), (e, t, key)
+                assert next_step[t] == step[t] + 1
+            queue = d["next", "cdp", "action_queue"][t]
+            replanned = not torch.equal(queue, d["cdp", "action_queue"][t])
+            assert replanned == bool(step[t] % config.n_valid == 0), (e, t)
+            torch.testing.assert_close(d["action"][t], unnorm(queue[step[t] % config.n_valid]))
+            # The executed action (normalised) enters the history.
+            torch.testing.assert_close(d["next", "cdp", "action_history"][t, -1], queue[step[t] % config.n_valid])
+        assert step.max() < MAX_STEPS[e], "each env ends its episodes at its own length"
+    return resets_seen
+
+
+@pytest.mark.parametrize("kind", ["serial", "parallel"])
+def test_collector_carries_state_per_env(kind, policy, config):
+    actor = CDPActor(policy)
+    data = collect(batched(kind), actor, frames=3 * 30)
+    assert data.batch_size == (3, 30)
+    resets = check_trajectories(data, actor, config)
+    assert resets >= 3 * 2, "every env must have been reset mid-collection"
+    # Resets are per env: at a frame where env 0 resets, env 2 (another length) carries on.
+    init0 = data["is_init"][0].squeeze(-1).nonzero().squeeze(-1)
+    t = int(init0[init0 > 0][0])
+    assert data["cdp", "step"][2, t] != 0
+
+
+def test_cached_and_uncached_actors_act_the_same(policy, config):
+    a = collect(batched("serial"), CDPActor(policy, use_cache=True), frames=3 * 40)
+    b = collect(batched("serial"), CDPActor(policy, use_cache=False), frames=3 * 40)
+    assert (a["is_init"].sum() > 6)  # several episode resets inside the run
+    assert (a["cdp", "step"] % config.n_valid == 0).sum() > 12  # and many AR steps
+    torch.testing.assert_close(a["action"], b["action"], atol=1e-5, rtol=0)
+    assert "kv_cache" not in b["cdp"].keys()
+
+
+def test_rollout_without_collector(policy, config):
+    env = make_pendulum(max_steps=20)
+    actor = CDPActor(policy)
+    env.append_transform(actor.make_tensordict_primer())
+    td = env.rollout(20, actor)
+    assert td.batch_size == (20,)
+    assert td["next", "cdp", "step"].squeeze(-1).tolist() == list(range(1, 21))
+    assert td["next", "cdp", "history_mask"][-1].all()
+
+
+def test_multisync_collector_returns_state_free_data(policy):
+    actor = CDPActor(policy)
+    from cdp.actor import exclude_state
+    collector = MultiSyncCollector([functools.partial(make_pendulum, 9)] * 2, actor, frames_per_batch=40,
+                                   total_frames=40, auto_register_policy_transforms=True, postproc=exclude_state)
+    data = next(iter(collector))
+    collector.shutdown()
+    assert data.numel() == 40
+    assert "cdp" not in data.keys() and "cdp" not in data["next"].keys()
+    assert torch.isfinite(data["action"]).all()
+
+
+def test_replay_buffer_drops_state_and_slices_windows(policy):
+    data = collect(batched("serial"), CDPActor(policy), frames=3 * 30)
+    rb = state_free_replay_buffer(LazyTensorStorage(1000), sampler=SliceSampler(slice_len=5, traj_key=("collector", "traj_ids")),
+                                  batch_size=20)
+    rb.extend(data.reshape(-1))
+    stored = rb[:]
+    assert "cdp" not in stored.keys() and "cdp" not in stored["next"].keys()
+    sample = rb.sample()
+    ids = sample["collector", "traj_ids"].view(4, 5)
+    assert (ids == ids[:, :1]).all(), "each slice comes from one trajectory"
+    steps = sample["step_count"].view(4, 5)
+    assert ((steps[:, 1:] - steps[:, :-1]) == 1).all()
+    keep = state_free_replay_buffer(LazyTensorStorage(1000), keep_state=True)
+    keep.extend(data.reshape(-1))
+    assert "cdp" in keep[:].keys()
+
+
+def test_env_mismatch_is_caught_when_actor_meets_env(config):
+    from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv
+    from cdp.envs.transforms import FrameStack
+    from torchrl.data import Bounded, Composite, Unbounded
+    policy = CausalDiffusionPolicy.from_specs(Composite(observation=Unbounded(shape=(2, 3))),
+                                              Bounded(-1, 1, shape=(2,)), config)
+    actor = CDPActor(policy)
+    with pytest.raises(ValueError, match="the env's 'action' has 1 dims, the policy acts in 2"):
+        make_pendulum().append_transform(actor.make_tensordict_primer()).specs
+    policy4 = CausalDiffusionPolicy.from_specs(Composite(observation=Unbounded(shape=(2, 4))),
+                                               Bounded(-1, 1, shape=(1,)), config)
+    with pytest.raises(ValueError, match=r"env observation 'observation' has frames of shape \[3\]"):
+        make_pendulum().append_transform(CDPActor(policy4).make_tensordict_primer()).specs
+    policy_px = CausalDiffusionPolicy.from_specs(Composite(pixels=Unbounded(shape=(2, 3, 8, 8))),
+                                                 Bounded(-1, 1, shape=(1,)), config)
+    with pytest.raises(KeyError, match=r"no observation \['pixels'\]"):
+        make_pendulum().append_transform(CDPActor(policy_px).make_tensordict_primer()).specs
+    # No primer at all: the actor says what to add.
+    env = make_pendulum()
+    actor = CDPActor(CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, config))
+    with pytest.raises(KeyError, match="make_tensordict_primer"):
+        actor(env.reset())
