@@ -1,4 +1,9 @@
 """Causal Diffusion Policy on TorchRL."""
+import os
+
+# MuJoCo picks its GL backend when first imported; headless EGL unless the user chose.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from .config import CDPConfig
 from .policy import CausalDiffusionPolicy
 

@@ -1,0 +1,170 @@
+"""MetaWorld tasks (v3, metaworld 3.1.1) with state, image or point-cloud observations.
+
+Keys, the same for every task:
+
+- ``"observation"``: the 39-d MetaWorld state, goal visible (``obs="state"``);
+- ``"agent_pos"``: hand position and gripper opening, 4-d (``pixels`` and
+  ``point_cloud``, as 3D Diffusion Policy pairs the cloud with robot state);
+- ``"pixels"``: ``uint8 [3, H, W]`` (``obs="pixels"``);
+- ``"point_cloud"``: ``[N, 3]`` world-frame points (``obs="point_cloud"``);
+- ``"expert_state"``: the full state for the scripted expert, never a policy input;
+- ``"success"``: MetaWorld's success flag of the step.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+__all__ = ["METAWORLD_TASKS", "MetaWorldObservations", "WORKSPACE", "unproject_depth", "farthest_point_sample"]
+
+METAWORLD_TASKS = ("bin-picking", "box-close", "disassemble", "reach")
+# MetaWorld's corner cameras are mounted with a roll of 180 degrees.
+_UPSIDE_DOWN = {"corner", "corner2", "corner3"}
+# The workspace a cloud is cropped to (world frame, metres): above the table
+# top (z = 0), around the reachable area in front of the robot.
+WORKSPACE = {
+    "default": ((-0.55, 0.25, 0.005), (0.55, 1.05, 0.6)),
+}
+
+
+def unproject_depth(depth: np.ndarray, fovy_deg: float, cam_pos: np.ndarray, cam_mat: np.ndarray) -> np.ndarray:
+    """World-frame points of a MuJoCo depth image (rows top-down, as ``mujoco.Renderer`` returns them).
+
+    A MuJoCo camera looks down its -z axis with +y up; ``depth`` is the
+    distance along that axis.
+    """
+    H, W = depth.shape
+    f = 0.5 * H / np.tan(np.deg2rad(fovy_deg) / 2)
+    u = np.arange(W) + 0.5 - W / 2
+    v = np.arange(H) + 0.5 - H / 2
+    uu, vv = np.meshgrid(u, v)
+    cam = np.stack([uu * depth / f, -vv * depth / f, -depth], axis=-1).reshape(-1, 3)
+    return cam @ cam_mat.reshape(3, 3).T + cam_pos
+
+
+def farthest_point_sample(points: torch.Tensor, n: int) -> torch.Tensor:
+    """``n`` points by farthest-point sampling, starting from the first (deterministic).
+
+    With fewer than ``n`` points the cloud is padded by repeating its points.
+    """
+    N = points.shape[0]
+    if N == 0:
+        return points.new_zeros(n, points.shape[1])
+    if N <= n:
+        return points[torch.arange(n) % N]
+    chosen = torch.empty(n, dtype=torch.long)
+    dist = torch.full((N,), float("inf"))
+    idx = 0
+    for i in range(n):
+        chosen[i] = idx
+        dist = torch.minimum(dist, (points - points[idx]).pow(2).sum(-1))
+        idx = int(dist.argmax())
+    return points[chosen]
+
+
+class MetaWorldObservations(gym.Wrapper):
+    """Turns a MetaWorld env's observation into the dict of keys above (rendering headless)."""
+
+    def __init__(self, env, obs: str = "state", image_size: int = 84, num_points: int = 512,
+                 camera: str = "corner2", workspace=None):
+        super().__init__(env)
+        if obs not in ("state", "pixels", "point_cloud"):
+            raise ValueError(f"obs must be 'state', 'pixels' or 'point_cloud', got {obs!r}")
+        self.obs_type = obs
+        self.image_size = image_size
+        self.num_points = num_points
+        self.camera = camera
+        self.workspace = np.asarray(workspace or WORKSPACE["default"], dtype=np.float64)
+        self._renderer = None
+        box = gym.spaces.Box
+        spaces = {"expert_state": box(-np.inf, np.inf, (39,), np.float64),
+                  "success": box(0, 1, (1,), np.bool_)}
+        if obs == "state":
+            spaces["observation"] = box(-np.inf, np.inf, (39,), np.float32)
+        else:
+            spaces["agent_pos"] = box(-np.inf, np.inf, (4,), np.float32)
+        if obs == "pixels":
+            spaces["pixels"] = box(0, 255, (3, image_size, image_size), np.uint8)
+        if obs == "point_cloud":
+            spaces["point_cloud"] = box(-np.inf, np.inf, (num_points, 3), np.float32)
+        self.observation_space = gym.spaces.Dict(spaces)
+
+    def _render(self, depth: bool):
+        import mujoco
+
+        base = self.env.unwrapped
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(base.model, self.image_size, self.image_size)
+        r = self._renderer
+        if depth:
+            r.enable_depth_rendering()
+        else:
+            r.disable_depth_rendering()
+        r.update_scene(base.data, camera=self.camera)
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        return r.render()
+
+    def point_cloud(self) -> np.ndarray:
+        base = self.env.unwrapped
+        cam = base.model.camera(self.camera).id
+        depth = self._render(depth=True)
+        pts = unproject_depth(depth, base.model.cam_fovy[cam], base.data.cam_xpos[cam], base.data.cam_xmat[cam])
+        low, high = self.workspace
+        pts = pts[np.all((pts >= low) & (pts <= high), axis=1)]
+        return farthest_point_sample(torch.from_numpy(pts).float(), self.num_points).numpy()
+
+    def _observe(self, state, info):
+        state = np.asarray(state, dtype=np.float64)
+        out = {"expert_state": state, "success": np.array([bool(info.get("success", 0.0))], dtype=np.bool_)}
+        if self.obs_type == "state":
+            out["observation"] = state.astype(np.float32)
+        else:
+            out["agent_pos"] = state[:4].astype(np.float32)
+        if self.obs_type == "pixels":
+            img = self._render(depth=False)
+            if self.camera in _UPSIDE_DOWN:
+                img = img[::-1]
+            out["pixels"] = np.ascontiguousarray(img.transpose(2, 0, 1))
+        elif self.obs_type == "point_cloud":
+            out["point_cloud"] = self.point_cloud()
+        return out
+
+    def reset(self, **kwargs):
+        state, info = self.env.reset(**kwargs)
+        # MT1 sets a new task at every reset, and with it a hidden goal: show it again.
+        base = self.env.unwrapped
+        base._partially_observable = False
+        state = np.array(state, dtype=np.float64)
+        state[-3:] = base._get_pos_goal()
+        return self._observe(state, {}), info
+
+    def step(self, action):
+        state, reward, terminated, truncated, info = self.env.step(action)
+        return self._observe(state, info), reward, terminated, truncated, info
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        return super().close()
+
+
+def make_metaworld_gym(task: str, obs: str = "state", seed: int = 0, terminate_on_success: bool = False,
+                       **kwargs) -> gym.Env:
+    import metaworld  # noqa: F401  (registers the Meta-World/* ids)
+
+    if task not in METAWORLD_TASKS:
+        raise ValueError(f"unknown MetaWorld task {task!r}; known: {', '.join(METAWORLD_TASKS)}")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make("Meta-World/MT1", env_name=f"{task}-v3", seed=seed, disable_env_checker=True,
+                       terminate_on_success=terminate_on_success)
+    return MetaWorldObservations(env, obs=obs, **kwargs)
