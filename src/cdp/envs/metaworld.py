@@ -23,8 +23,6 @@ import torch
 __all__ = ["METAWORLD_TASKS", "MetaWorldObservations", "WORKSPACE", "unproject_depth", "farthest_point_sample"]
 
 METAWORLD_TASKS = ("bin-picking", "box-close", "disassemble", "reach")
-# MetaWorld's corner cameras are mounted with a roll of 180 degrees.
-_UPSIDE_DOWN = {"corner", "corner2", "corner3"}
 # The workspace a cloud is cropped to (world frame, metres): above the table
 # top (z = 0), around the reachable area in front of the robot.
 WORKSPACE = {
@@ -71,16 +69,18 @@ class MetaWorldObservations(gym.Wrapper):
     """Turns a MetaWorld env's observation into the dict of keys above (rendering headless)."""
 
     def __init__(self, env, obs: str = "state", image_size: int = 84, num_points: int = 512,
-                 camera: str = "corner2", workspace=None):
+                 camera: str = "corner2", workspace=None, depth_size: int = 128):
         super().__init__(env)
         if obs not in ("state", "pixels", "point_cloud"):
             raise ValueError(f"obs must be 'state', 'pixels' or 'point_cloud', got {obs!r}")
         self.obs_type = obs
         self.image_size = image_size
+        # Depth is rendered finer than images: at 84 x 84 the crop keeps fewer than 512 distinct points.
+        self.depth_size = depth_size
         self.num_points = num_points
         self.camera = camera
         self.workspace = np.asarray(workspace or WORKSPACE["default"], dtype=np.float64)
-        self._renderer = None
+        self._renderers = {}
         box = gym.spaces.Box
         spaces = {"expert_state": box(-np.inf, np.inf, (39,), np.float64),
                   "success": box(0, 1, (1,), np.bool_)}
@@ -98,17 +98,27 @@ class MetaWorldObservations(gym.Wrapper):
         import mujoco
 
         base = self.env.unwrapped
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(base.model, self.image_size, self.image_size)
-        r = self._renderer
+        size = self.depth_size if depth else self.image_size
+        if depth not in self._renderers:
+            self._renderers[depth] = mujoco.Renderer(base.model, size, size)
+        r = self._renderers[depth]
         if depth:
             r.enable_depth_rendering()
-        else:
-            r.disable_depth_rendering()
         r.update_scene(base.data, camera=self.camera)
         r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         return r.render()
+
+    def upright(self, image: np.ndarray) -> np.ndarray:
+        """The image as a person would hold the camera.
+
+        Several MetaWorld cameras (``corner``, ``corner2``, ...) are mounted
+        with a 180-degree roll: their image-up axis points down in the world.
+        Those images are rotated by 180 degrees (rows and columns flipped).
+        """
+        base = self.env.unwrapped
+        up = base.data.cam_xmat[base.model.camera(self.camera).id].reshape(3, 3)[:, 1]
+        return np.ascontiguousarray(image[::-1, ::-1]) if up[2] < 0 else image
 
     def point_cloud(self) -> np.ndarray:
         base = self.env.unwrapped
@@ -127,9 +137,7 @@ class MetaWorldObservations(gym.Wrapper):
         else:
             out["agent_pos"] = state[:4].astype(np.float32)
         if self.obs_type == "pixels":
-            img = self._render(depth=False)
-            if self.camera in _UPSIDE_DOWN:
-                img = img[::-1]
+            img = self.upright(self._render(depth=False))
             out["pixels"] = np.ascontiguousarray(img.transpose(2, 0, 1))
         elif self.obs_type == "point_cloud":
             out["point_cloud"] = self.point_cloud()
@@ -149,9 +157,9 @@ class MetaWorldObservations(gym.Wrapper):
         return self._observe(state, info), reward, terminated, truncated, info
 
     def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        for r in self._renderers.values():
+            r.close()
+        self._renderers = {}
         return super().close()
 
 

@@ -1,0 +1,119 @@
+"""MetaWorld envs: every task and observation type, point clouds, experts, degradations."""
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from cdp.envs import GaussianNoise, LowerResolution, SubsamplePoints, list_envs, make_env, make_expert
+from cdp.envs.metaworld import METAWORLD_TASKS, WORKSPACE, farthest_point_sample
+
+TASKS = [f"metaworld/{t}" for t in METAWORLD_TASKS]
+
+
+def test_registry_lists_the_paper_tasks():
+    assert set(TASKS) <= set(list_envs())
+    with pytest.raises(ValueError, match="unknown env 'metaworld/fly'; known envs: metaworld/bin-picking"):
+        make_env("metaworld/fly")
+
+
+@pytest.mark.parametrize("name", TASKS)
+@pytest.mark.parametrize("obs", ["state", "pixels", "point_cloud"])
+def test_task_builds_and_steps(name, obs):
+    env = make_env(name, obs=obs, max_steps=4, image_size=32, num_points=64, depth_size=64)
+    check_env_specs(env)
+    td = env.rollout(4, make_expert(name))
+    assert td["next", "truncated"][-1].item()
+    keys = {"state": {"observation": (2, 39)}, "pixels": {"pixels": (2, 3, 32, 32), "agent_pos": (2, 4)},
+            "point_cloud": {"point_cloud": (2, 64, 3), "agent_pos": (2, 4)}}[obs]
+    for key, shape in keys.items():
+        assert td[key].shape == (4, *shape)
+    assert td["next", "success"].dtype == torch.bool
+    if obs == "pixels":
+        assert td["pixels"].dtype == torch.uint8 and td["pixels"].float().std() > 5
+    env.close()
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_point_cloud_lies_in_crop_and_on_the_object(name):
+    env = make_env(name, obs="point_cloud", max_steps=5)
+    td = env.reset()
+    cloud = td["point_cloud"][-1]
+    low, high = (torch.tensor(b, dtype=cloud.dtype) for b in WORKSPACE["default"])
+    assert ((cloud >= low) & (cloud <= high)).all()
+    assert cloud.unique(dim=0).shape[0] >= 500, "the crop must keep enough distinct points"
+    state = td["expert_state"].float()
+    obj, hand = state[4:7], state[:3]
+    # The object and the gripper are seen: some point lies within a few cm of each.
+    assert (cloud - obj).norm(dim=-1).min() < 0.04
+    assert (cloud - hand).norm(dim=-1).min() < 0.08
+    env.close()
+
+
+@pytest.mark.parametrize("camera", ["corner", "corner2", "corner4"])
+def test_images_are_upright(camera):
+    """Cameras pitched down at the table: rays at the top of an upright image travel further."""
+    from cdp.envs.metaworld import make_metaworld_gym
+
+    env = make_metaworld_gym("reach", obs="pixels", camera=camera)
+    env.reset(seed=0)
+    depth = env.upright(env._render(depth=True))
+    env.close()
+    assert np.median(depth[:20]) > np.median(depth[-20:])
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_expert_succeeds(name):
+    env = make_env(name, obs="state", max_steps=200)
+    expert = make_expert(name)
+    for seed in (0, 1):
+        env.set_seed(seed)
+        td = env.rollout(200, expert)
+        assert td["next", "success"].any(), f"{name} seed {seed}"
+    env.close()
+
+
+def test_farthest_point_sampling_spreads_points():
+    g = torch.Generator().manual_seed(0)
+    cluster = torch.randn(1000, 3, generator=g) * 0.01
+    outlier = torch.tensor([[5.0, 5.0, 5.0]])
+    picked = farthest_point_sample(torch.cat([cluster, outlier]), 8)
+    assert (picked == outlier).all(-1).any(), "FPS must reach the far point"
+    assert farthest_point_sample(cluster[:3], 8).shape == (8, 3)
+
+
+def test_gaussian_noise_changes_only_its_key():
+    t = GaussianNoise("point_cloud", std=0.05, seed=0)
+    td = TensorDict(point_cloud=torch.zeros(128, 3), agent_pos=torch.ones(4), pixels=torch.zeros(3, 8, 8, dtype=torch.uint8))
+    out = t(td.clone())
+    assert torch.equal(out["agent_pos"], td["agent_pos"]) and torch.equal(out["pixels"], td["pixels"])
+    assert abs(out["point_cloud"].std().item() - 0.05) < 0.01
+    img = GaussianNoise("pixels", std=0.1, seed=0)(td.clone())["pixels"]
+    assert img.dtype == torch.uint8 and img.float().mean() > 5
+
+
+def test_subsample_and_lower_resolution():
+    td = TensorDict(point_cloud=torch.randn(512, 3), pixels=torch.randint(0, 255, (3, 84, 84), dtype=torch.uint8),
+                    agent_pos=torch.ones(4))
+    sub = SubsamplePoints("point_cloud", 64, seed=0)(td.clone())
+    assert sub["point_cloud"].shape == (64, 3)
+    rows = (sub["point_cloud"][:, None] == td["point_cloud"][None]).all(-1).any(-1)
+    assert rows.all(), "subsampled points are points of the cloud"
+    low = LowerResolution("pixels", 21)(td.clone())
+    assert low["pixels"].shape == (3, 84, 84) and low["pixels"].dtype == torch.uint8
+    assert low["pixels"].unique().numel() < td["pixels"].unique().numel() or not torch.equal(low["pixels"], td["pixels"])
+    blocks = low["pixels"].float().unfold(1, 4, 4).unfold(2, 4, 4)
+    assert (blocks.amax((-1, -2)) == blocks.amin((-1, -2))).all(), "each 4x4 block is one coarse pixel"
+    assert torch.equal(low["agent_pos"], td["agent_pos"]) and torch.equal(low["point_cloud"], td["point_cloud"])
+
+
+def test_degradation_in_env_changes_only_that_key():
+    env = make_env("metaworld/reach", obs="point_cloud", max_steps=3, num_points=128,
+                   transforms=[GaussianNoise("point_cloud", std=0.1, seed=0)])
+    clean = make_env("metaworld/reach", obs="point_cloud", max_steps=3, num_points=128)
+    a, b = env.reset(), clean.reset()
+    assert torch.equal(a["agent_pos"], b["agent_pos"])
+    d = (a["point_cloud"] - b["point_cloud"]).std().item()
+    assert 0.07 < d < 0.13
+    env.close()
+    clean.close()
