@@ -295,8 +295,8 @@ class CausalDiffusionPolicy(TensorDictSequential):
         needed only for a policy built with a custom encoder.
         """
         payload = read_checkpoint(path, map_location)
-        if isinstance(payload, dict) and "policy" in payload and "format" not in payload:
-            payload = payload["policy"]
+        if isinstance(payload, dict) and payload.get("format") == "cdp.TrainCheckpoint":
+            payload = payload["policy"]  # a training checkpoint: its EMA weights
         return cls.from_payload(payload, config, encoder, source=str(path))
 
 

@@ -1,0 +1,312 @@
+"""The ``cdp`` command: ``collect``, ``train``, ``eval`` and ``quickstart``.
+
+Errors a user can cause (a missing dataset, an unknown env or preset, a
+corrupt checkpoint, a dataset that does not fit the env) print one line,
+``cdp: error: ...``, and exit with status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from .config import CDPConfig
+
+__all__ = ["main", "PRESETS"]
+
+_TASKS = ("bin-picking", "box-close", "disassemble", "reach")
+_OBS = ("state", "pixels", "point_cloud")
+
+
+def _paper_presets() -> dict:
+    presets = {}
+    for task in _TASKS:
+        for obs in _OBS:
+            # The paper's simulation table and the official code's model size; 3000 epochs of
+            # 10 demos x 200 steps at batch 64 is about 94k steps.
+            presets[f"{task}-{obs}"] = {"env": f"metaworld/{task}", "obs": obs,
+                                        "model": {}, "train": {"steps": 94_000}}
+    presets["quickstart"] = {
+        "env": "metaworld/reach", "obs": "state",
+        "model": {"history": 8, "n_valid": 8, "n_redundant": 4, "chunk": 4, "d_model": 128, "n_layers": 4,
+                  "n_heads": 4, "cyclic_period": 32, "dropout": 0.0, "history_noise": 1 / 6},
+        "train": {"steps": 1500, "batch_size": 64, "lr": 1e-3, "warmup_steps": 100, "ema_max": 0.999,
+                  "checkpoint_every": 500, "log_every": 50},
+        "collect": {"episodes": 20, "max_steps": 100},
+        "eval": {"episodes": 20, "max_steps": 100},
+    }
+    return presets
+
+
+PRESETS = _paper_presets()
+
+
+class CLIError(Exception):
+    pass
+
+
+def _parse_value(text: str, default):
+    if isinstance(default, bool):
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise CLIError(f"expected a boolean, got {text!r}")
+    if isinstance(default, int):
+        return int(text)
+    if isinstance(default, float):
+        return float(text)
+    if isinstance(default, tuple):
+        return tuple(float(x) for x in text.split(","))
+    return text
+
+
+def _overrides(pairs, model: dict, train: dict):
+    from .train import TrainConfig
+
+    model_fields = {f.name: f.default for f in dataclasses.fields(CDPConfig)}
+    train_fields = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise CLIError(f"--set takes key=value, got {pair!r}")
+        key, value = pair.split("=", 1)
+        try:
+            if key in model_fields:
+                model[key] = _parse_value(value, model_fields[key])
+            elif key in train_fields:
+                train[key] = _parse_value(value, train_fields[key])
+            else:
+                raise CLIError(f"--set {key}: not a field of CDPConfig or TrainConfig")
+        except ValueError as err:
+            raise CLIError(f"--set {key}={value}: {err}") from None
+
+
+def _preset(name: str) -> dict:
+    if name not in PRESETS:
+        raise CLIError(f"unknown preset {name!r}; presets: {', '.join(sorted(PRESETS))}")
+    return json.loads(json.dumps(PRESETS[name]))
+
+
+def cmd_collect(args):
+    from .data import collect_demos, dataset_size_bytes
+
+    env_kwargs = {k: v for k, v in (("num_points", args.num_points), ("image_size", args.image_size)) if v}
+    ds = collect_demos(args.env, args.obs, episodes=args.episodes, seed=args.seed, max_steps=args.max_steps,
+                       out=args.out, progress=not args.quiet, **env_kwargs)
+    rate = ds.meta["expert_success_rate"]
+    print(f"kept {ds.n_episodes} episodes ({len(ds)} frames); expert success {rate:.0%} over "
+          f"{ds.meta['attempts']} attempts; {dataset_size_bytes(args.out) / 1e6:.1f} MB on disk at {args.out}")
+    return ds
+
+
+def _build_policy(dataset, model_cfg: dict, policy_kind: str, obs_frames_default=2):
+    import torch
+    from torchrl.data import Composite, Unbounded
+
+    from .policy import CausalDiffusionPolicy
+
+    if policy_kind == "dp":
+        model_cfg["history"] = 0
+    config = CDPConfig(**model_cfg)
+    shapes = {(tuple(k) if isinstance(k, list) else k): tuple(dataset.frames.get(tuple(k) if isinstance(k, list) else k).shape[1:])
+              for k in dataset.meta["obs_keys"]}
+    obs_spec = Composite({k: Unbounded(shape=(config.obs_frames, *s),
+                                       dtype=dataset.frames.get(k).dtype if dataset.frames.get(k).dtype == torch.uint8 else torch.float32)
+                          for k, s in shapes.items()})
+    return CausalDiffusionPolicy.from_specs(obs_spec, Unbounded(shape=(dataset.action_dim,)), config)
+
+
+def cmd_train(args, extra_eval=None):
+    from .data import DemoDataset
+    from .evaluate import evaluate
+    from .train import CHECKPOINT, Trainer, TrainConfig, make_logger
+
+    preset = _preset(args.preset) if args.preset else {"model": {}, "train": {}}
+    env_name = args.env or preset.get("env")
+    obs = args.obs or preset.get("obs", "state")
+    if env_name is None:
+        raise CLIError("give --env (or a --preset that names one)")
+    from .envs import _lookup
+
+    try:
+        _lookup(env_name)
+    except ValueError as err:
+        raise CLIError(str(err)) from None
+    model, train = dict(preset["model"]), dict(preset["train"])
+    _overrides(args.set, model, train)
+    if args.steps:
+        train["steps"] = args.steps
+    if args.device:
+        train["device"] = args.device
+    dataset = DemoDataset.load(args.data)
+    if dataset.meta.get("env") not in (None, env_name):
+        raise CLIError(f"dataset {args.data} was made on {dataset.meta['env']}, not {env_name}")
+    if dataset.meta.get("obs") not in (None, obs):
+        raise CLIError(f"dataset {args.data} holds {dataset.meta['obs']!r} observations, not {obs!r}")
+    env_action_dim = _env_action_dim(env_name)
+    if dataset.action_dim != env_action_dim:
+        raise CLIError(f"dataset {args.data} has {dataset.action_dim}-d actions; {env_name} acts in {env_action_dim}")
+    out = Path(args.out)
+    ckpt = out / CHECKPOINT
+    if ckpt.exists() and not args.resume:
+        raise CLIError(f"{ckpt} exists: pass --resume to continue it, or another --out")
+    if args.resume and not ckpt.exists():
+        raise CLIError(f"--resume: no checkpoint at {ckpt}")
+    policy = _build_policy(dataset, model, args.policy)
+    tcfg = TrainConfig(**train)
+    eval_cfg = preset.get("eval", {})
+    eval_episodes = args.eval_episodes if args.eval_episodes is not None else eval_cfg.get("episodes", tcfg.eval_episodes)
+    eval_steps = eval_cfg.get("max_steps", dataset.meta.get("max_steps", tcfg.eval_max_steps))
+    env_kwargs = dataset.meta.get("env_kwargs", {})
+
+    def eval_fn(p):
+        return evaluate(p, env_name, obs, episodes=eval_episodes, max_steps=eval_steps, env_kwargs=env_kwargs,
+                        progress=not args.quiet)
+
+    logger = make_logger(args.logger, out, name=f"{args.policy}-{env_name.replace('/', '_')}-{obs}")
+    run = {"env": env_name, "obs": obs, "data": str(args.data), "policy": args.policy, "preset": args.preset,
+           "eval_max_steps": eval_steps, "env_kwargs": env_kwargs}
+    trainer = Trainer(policy, dataset, tcfg, out, eval_fn=eval_fn if eval_episodes else None, logger=logger,
+                      run_info=run, progress=not args.quiet)
+    if args.resume:
+        trainer.resume(ckpt)
+    metrics = trainer.fit()
+    if trainer.rank == 0:
+        shown = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in metrics.items()
+                 if isinstance(v, (int, float))}
+        print(f"trained {trainer.step} steps -> {ckpt}; {shown}")
+    return trainer, metrics
+
+
+def _env_action_dim(env_name: str) -> int:
+    # MetaWorld's Sawyer acts in 4 dims; other simulators report theirs through the env.
+    if env_name.startswith("metaworld/"):
+        return 4
+    from .envs import make_env
+
+    env = make_env(env_name)
+    try:
+        return int(env.action_spec.shape[-1])
+    finally:
+        env.close()
+
+
+def cmd_eval(args):
+    from .evaluate import evaluate
+    from .policy import CausalDiffusionPolicy, read_checkpoint
+
+    ckpt = read_checkpoint(args.checkpoint)
+    run = ckpt.get("run", {}) if isinstance(ckpt, dict) else {}
+    policy = CausalDiffusionPolicy.load(args.checkpoint)
+    env_name = args.env or run.get("env")
+    obs = args.obs or run.get("obs", "state")
+    if env_name is None:
+        raise CLIError(f"{args.checkpoint} does not say its env: pass --env")
+    results = []
+    for noise in args.noise:
+        r = evaluate(policy, env_name, obs, episodes=args.episodes, max_steps=args.max_steps or run.get("eval_max_steps", 200),
+                     seed=args.seed, n_envs=args.num_envs, noise=noise, env_kwargs=run.get("env_kwargs", {}),
+                     progress=not args.quiet)
+        results.append(r)
+    print(f"| env | obs | noise | episodes | success | return | length |\n|---|---|---|---|---|---|---|")
+    for r in results:
+        print(f"| {r['env']} | {r['obs']} | {r['noise']} | {r['episodes']} | {r['success_rate']:.0%} | "
+              f"{r['mean_return']:.1f} | {r['mean_length']:.1f} |")
+    out = Path(args.json) if args.json else Path(args.checkpoint).with_suffix(".eval.json")
+    out.write_text(json.dumps({"checkpoint": str(args.checkpoint), "results": results}, indent=2))
+    print(f"wrote {out}")
+    return results
+
+
+def cmd_quickstart(args):
+    """Demonstrations -> a small CDP -> evaluation, on MetaWorld reach with state observations."""
+    preset = PRESETS["quickstart"]
+    out = Path(args.out)
+    t0 = time.time()
+    data = out / "data"
+    if not (data / "meta.json").exists():
+        cmd_collect(argparse.Namespace(env=preset["env"], obs=preset["obs"], episodes=preset["collect"]["episodes"],
+                                       seed=0, max_steps=preset["collect"]["max_steps"], out=data, num_points=None,
+                                       image_size=None, quiet=args.quiet))
+    run = out / "run"
+    resume = (run / "checkpoint.pt").exists()
+    trainer, metrics = cmd_train(argparse.Namespace(
+        preset="quickstart", env=None, obs=None, data=data, out=run, policy=args.policy, set=args.set, steps=args.steps,
+        device=args.device, resume=resume, logger="csv", eval_episodes=preset["eval"]["episodes"], quiet=args.quiet))
+    rate = metrics.get("eval/success_rate")
+    minutes = (time.time() - t0) / 60
+    print(f"quickstart: success rate {rate:.0%} on {preset['eval']['episodes']} episodes of {preset['env']} "
+          f"in {minutes:.1f} min; checkpoint {run / 'checkpoint.pt'}")
+    return rate
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="cdp", description="Causal Diffusion Policy on TorchRL")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("collect", help="scripted-expert demonstrations to a dataset folder")
+    c.add_argument("--env", required=True)
+    c.add_argument("--obs", default="state", choices=_OBS)
+    c.add_argument("--episodes", type=int, default=10)
+    c.add_argument("--max-steps", type=int, default=200)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--num-points", type=int)
+    c.add_argument("--image-size", type=int)
+    c.add_argument("--out", required=True, type=Path)
+    c.add_argument("--quiet", action="store_true")
+
+    t = sub.add_parser("train", help="train a policy on a dataset")
+    t.add_argument("--env")
+    t.add_argument("--obs", choices=_OBS)
+    t.add_argument("--data", required=True, type=Path)
+    t.add_argument("--out", required=True, type=Path)
+    t.add_argument("--preset", help=f"one of: {', '.join(sorted(PRESETS))}")
+    t.add_argument("--policy", default="cdp", choices=("cdp", "dp"), help="dp: the Diffusion Policy baseline (history 0)")
+    t.add_argument("--set", nargs="*", metavar="KEY=VALUE", help="override CDPConfig / TrainConfig fields")
+    t.add_argument("--steps", type=int)
+    t.add_argument("--device")
+    t.add_argument("--resume", action="store_true")
+    t.add_argument("--logger", default="csv", choices=("csv", "tensorboard", "wandb", "none"))
+    t.add_argument("--eval-episodes", type=int)
+    t.add_argument("--quiet", action="store_true")
+
+    e = sub.add_parser("eval", help="evaluate a checkpoint")
+    e.add_argument("--checkpoint", required=True, type=Path)
+    e.add_argument("--env")
+    e.add_argument("--obs", choices=_OBS)
+    e.add_argument("--episodes", type=int, default=20)
+    e.add_argument("--max-steps", type=int)
+    e.add_argument("--seed", type=int, default=100_000)
+    e.add_argument("--num-envs", type=int, default=1)
+    e.add_argument("--noise", type=float, nargs="*", default=[0.0])
+    e.add_argument("--json")
+    e.add_argument("--quiet", action="store_true")
+
+    q = sub.add_parser("quickstart", help="demos -> train -> eval on MetaWorld reach, in minutes on a CPU")
+    q.add_argument("--out", default="outputs/quickstart", type=Path)
+    q.add_argument("--policy", default="cdp", choices=("cdp", "dp"))
+    q.add_argument("--set", nargs="*", metavar="KEY=VALUE")
+    q.add_argument("--steps", type=int)
+    q.add_argument("--device")
+    q.add_argument("--quiet", action="store_true")
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from .data import DatasetError
+
+    try:
+        {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "quickstart": cmd_quickstart}[args.command](args)
+    except (CLIError, DatasetError, FileNotFoundError, ValueError, KeyError, RuntimeError) as err:
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"cdp: error: {message}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

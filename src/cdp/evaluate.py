@@ -1,0 +1,98 @@
+"""Evaluation of a policy through a TorchRL Collector with the CDPActor."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = ["evaluate"]
+
+
+def _noise_transforms(obs: str, noise: float):
+    if not noise:
+        return ()
+    from .envs import GaussianNoise
+
+    key = {"state": "observation", "pixels": "pixels", "point_cloud": "point_cloud"}[obs]
+    return (GaussianNoise(key, std=noise, seed=0),)
+
+
+@torch.no_grad()
+def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_steps: int = 200, seed: int = 100_000,
+             n_envs: int = 1, noise: float = 0.0, use_cache: bool = True, progress: bool = False,
+             env_kwargs: dict | None = None, return_frames: bool = False) -> dict:
+    """Success rate, mean return and mean episode length of ``policy`` on ``episodes`` episodes.
+
+    Episodes end at their first success (MetaWorld's evaluation rule) or at
+    ``max_steps``. Each of the ``n_envs`` envs (a ``ParallelEnv`` when more
+    than one) runs the same number of episodes, so the fast, successful
+    episodes of one env cannot crowd out the slow ones of another. ``noise``
+    adds Gaussian noise of that scale to the main observation (point cloud,
+    image or state), as the paper's robustness study does.
+    """
+    from torchrl.collectors import Collector
+    from torchrl.envs import ParallelEnv
+    from tqdm.auto import tqdm
+
+    from .actor import CDPActor, exclude_state
+    from .envs import make_env
+
+    env_kwargs = dict(env_kwargs or {})
+    transforms = _noise_transforms(obs, noise)
+
+    def make(i=0):
+        return make_env(env_name, obs=obs, max_steps=max_steps, seed=seed + 1000 * i, obs_frames=policy.config.obs_frames,
+                        terminate_on_success=True, transforms=transforms, **env_kwargs)
+
+    import functools
+
+    env = make() if n_envs == 1 else ParallelEnv(n_envs, [functools.partial(make, i) for i in range(n_envs)])
+    if n_envs > 1:
+        env.set_seed(seed)
+    was_training = policy.training
+    policy.eval()
+    actor = CDPActor(policy, use_cache=use_cache)
+    quota = math.ceil(episodes / n_envs)
+    collector = Collector(env, actor, frames_per_batch=max_steps * n_envs, total_frames=-1,
+                          auto_register_policy_transforms=True, postproc=exclude_state)
+    running = [{"return": 0.0, "length": 0, "success": False} for _ in range(n_envs)]
+    done_eps = [[] for _ in range(n_envs)]
+    frames = []
+    bar = tqdm(total=quota * n_envs, desc=f"eval {env_name}", unit="ep", disable=not progress)
+    try:
+        for data in collector:
+            data = data.reshape(n_envs, -1)
+            reward = data.get(("next", "reward")).reshape(n_envs, -1)
+            success = data.get(("next", "success")).reshape(n_envs, -1)
+            done = data.get(("next", "done")).reshape(n_envs, -1)
+            if return_frames and "pixels" in data.keys() and len(frames) < max_steps:
+                frames.append(data.get("pixels")[0, :, -1])
+            for i in range(n_envs):
+                for t in range(reward.shape[1]):
+                    r = running[i]
+                    r["return"] += float(reward[i, t])
+                    r["length"] += 1
+                    r["success"] |= bool(success[i, t])
+                    if done[i, t]:
+                        if len(done_eps[i]) < quota:
+                            done_eps[i].append(dict(r))
+                            bar.update(1)
+                        running[i] = {"return": 0.0, "length": 0, "success": False}
+            if all(len(d) >= quota for d in done_eps):
+                break
+    finally:
+        collector.shutdown()
+        bar.close()
+        env.close()
+        policy.train(was_training)
+    eps = [e for d in done_eps for e in d][:episodes] if n_envs == 1 else [e for d in done_eps for e in d]
+    out = {
+        "episodes": len(eps),
+        "success_rate": sum(e["success"] for e in eps) / len(eps),
+        "mean_return": sum(e["return"] for e in eps) / len(eps),
+        "mean_length": sum(e["length"] for e in eps) / len(eps),
+        "env": env_name, "obs": obs, "noise": noise, "seed": seed,
+    }
+    if return_frames and frames:
+        out["frames"] = torch.cat(frames)[:max_steps]
+    return out

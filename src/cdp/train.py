@@ -1,0 +1,286 @@
+"""Training: AdamW, cosine LR with warm-up, EMA, atomic checkpoints, exact resume, DDP.
+
+Run it as ``cdp train ...`` or, for several processes,
+``torchrun --nproc_per_node N -m cdp.train ...`` (same arguments): each rank
+draws its own windows, gradients are averaged by ``DistributedDataParallel``
+(gloo on CPU, nccl on GPU), and rank 0 logs and writes checkpoints.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .config import CDPConfig
+from .data import DemoDataset, WindowSampler, fit_normalizer
+from .policy import CausalDiffusionPolicy, atomic_save, read_checkpoint
+
+__all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT"]
+
+CHECKPOINT = "checkpoint.pt"
+TRAIN_FORMAT = "cdp.TrainCheckpoint"
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation and bookkeeping settings (defaults: Diffusion Policy's recipe)."""
+
+    steps: int = 20_000
+    batch_size: int = 64
+    lr: float = 1e-4
+    betas: tuple = (0.9, 0.95)
+    weight_decay: float = 1e-3
+    encoder_weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    grad_clip: float = 1.0
+    ema_power: float = 0.75
+    ema_max: float = 0.9999
+    seed: int = 0
+    log_every: int = 50
+    checkpoint_every: int = 1000
+    eval_every: int = 0
+    eval_episodes: int = 10
+    eval_max_steps: int = 200
+    compile: bool = False
+    bf16: bool = False
+    device: str = "cpu"
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name}: must be >= 1, got {getattr(self, name)}")
+        self.betas = tuple(self.betas)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["betas"] = list(self.betas)
+        return d
+
+
+class EMA:
+    """Diffusion Policy's EMA of the weights: decay ``1 - (1 + step) ** -power``, capped at ``max``."""
+
+    def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999):
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        self.power, self.max_decay = power, max_decay
+        self.step = 0
+
+    def decay(self) -> float:
+        return 0.0 if self.step == 0 else min(self.max_decay, 1 - (1 + self.step) ** -self.power)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module):
+        d = self.decay()
+        for e, p in zip(self.model.parameters(), model.parameters()):
+            e.lerp_(p.detach(), 1 - d)
+        for e, b in zip(self.model.buffers(), model.buffers()):
+            e.copy_(b)
+        self.step += 1
+
+
+class _Loss(nn.Module):
+    """The policy's loss as a forward, so DistributedDataParallel can hook it."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch, generator=None):
+        return self.policy.loss(batch, generator=generator)["loss"]
+
+
+def _dist():
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    return world, rank
+
+
+class Trainer:
+    """Trains a policy on a dataset; resumable from its checkpoint.
+
+    Args:
+        policy: the policy to train (its normaliser is fitted to the data
+            on a fresh start).
+        dataset: the demonstrations.
+        config: a :class:`TrainConfig`.
+        out: the run folder (``checkpoint.pt``, logs).
+        eval_fn: ``eval_fn(policy) -> dict`` of metrics, run every
+            ``eval_every`` steps and at the end, on the EMA weights.
+        logger: a TorchRL logger (CSV by default, in ``out``).
+        run_info: JSON-able facts kept in the checkpoint (env, obs, dataset).
+    """
+
+    def __init__(self, policy: CausalDiffusionPolicy, dataset: DemoDataset, config: TrainConfig, out, eval_fn=None,
+                 logger=None, run_info: dict | None = None, progress: bool = True):
+        self.world, self.rank = _dist()
+        self.config = config
+        self.out = Path(out)
+        self.device = torch.device(config.device)
+        if self.world > 1 and not torch.distributed.is_initialized():
+            backend = "nccl" if self.device.type == "cuda" else "gloo"
+            torch.distributed.init_process_group(backend)
+            if self.device.type == "cuda":
+                self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+                torch.cuda.set_device(self.device)
+        self.policy = policy.to(self.device)
+        self.dataset = dataset
+        self.eval_fn = eval_fn
+        self.run_info = dict(run_info or {})
+        self.progress = progress and self.rank == 0
+        if dataset.action_dim != policy.action_dim:
+            raise ValueError(f"the dataset's actions have {dataset.action_dim} dims, the policy acts in {policy.action_dim}")
+        self.windows = WindowSampler(dataset, policy.config, policy.obs_keys, device=self.device)
+        torch.manual_seed(config.seed + self.rank)
+        self.window_gen = torch.Generator().manual_seed(config.seed * 1000 + self.rank)
+        self.noise_gen = torch.Generator(device=self.device).manual_seed(config.seed * 1000 + 500 + self.rank)
+        enc_params = list(policy.encoder.parameters())
+        enc_ids = {id(p) for p in enc_params}
+        rest = [p for p in policy.parameters() if id(p) not in enc_ids]
+        self.optimizer = torch.optim.AdamW(
+            [{"params": rest, "weight_decay": config.weight_decay},
+             {"params": enc_params, "weight_decay": config.encoder_weight_decay}],
+            lr=config.lr, betas=config.betas)
+        warm, total = config.warmup_steps, config.steps
+
+        def schedule(step):
+            if step < warm:
+                return (step + 1) / warm
+            return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, schedule)
+        self.step = 0
+        self.ema = None
+        self.loss_module = _Loss(self.policy)
+        if self.world > 1:
+            self.loss_module = nn.parallel.DistributedDataParallel(self.loss_module)
+        if config.compile:
+            self.loss_module = torch.compile(self.loss_module)
+        self.logger = logger
+        self.history: list[float] = []
+
+    # -- checkpoints -----------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "format": TRAIN_FORMAT,
+            "policy": self.ema.model.payload(),  # what evaluation and `CausalDiffusionPolicy.load` use
+            "model": self.policy.payload(),
+            "ema_step": self.ema.step,
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "rng": {"torch": torch.get_rng_state(), "window": self.window_gen.get_state(),
+                    "noise": self.noise_gen.get_state().cpu()},
+            "step": self.step,
+            "train_config": self.config.to_dict(),
+            "run": self.run_info,
+        }
+
+    def save(self, path=None):
+        if self.rank == 0:
+            atomic_save(self.state(), path or self.out / CHECKPOINT)
+
+    def resume(self, path=None):
+        """Continue from a checkpoint: weights, EMA, optimiser, LR schedule, RNG states, step."""
+        path = Path(path or self.out / CHECKPOINT)
+        ckpt = read_checkpoint(path, map_location=self.device)
+        if ckpt.get("format") != TRAIN_FORMAT:
+            raise ValueError(f"{path} is not a cdp training checkpoint")
+        model = CausalDiffusionPolicy.from_payload(ckpt["model"], config=self.policy.config, source=str(path))
+        self.policy.load_state_dict(model.state_dict())
+        self.ema = EMA(self.policy, self.config.ema_power, self.config.ema_max)
+        ema = CausalDiffusionPolicy.from_payload(ckpt["policy"], source=str(path))
+        self.ema.model.load_state_dict(ema.state_dict())
+        self.ema.step = ckpt["ema_step"]
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        torch.set_rng_state(ckpt["rng"]["torch"].cpu())
+        self.window_gen.set_state(ckpt["rng"]["window"].cpu())
+        self.noise_gen.set_state(ckpt["rng"]["noise"].to(self.noise_gen.device) if self.device.type == "cuda"
+                                 else ckpt["rng"]["noise"].cpu())
+        self.step = ckpt["step"]
+        return self
+
+    # -- the loop ------------------------------------------------------------------
+    def train_step(self) -> float:
+        self.policy.train()
+        batch = self.windows.sample(self.config.batch_size, self.window_gen)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.bf16):
+            loss = self.loss_module(batch, generator=self.noise_gen)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.config.grad_clip:
+            nn.utils.clip_grad_norm_(self.policy.parameters(), self.config.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.ema.update(self.policy)
+        self.step += 1
+        return loss.item()
+
+    def fit(self, steps: int | None = None) -> dict:
+        """Train up to ``config.steps`` (or ``steps`` more); returns the last metrics."""
+        from tqdm.auto import tqdm
+
+        cfg = self.config
+        if self.ema is None:
+            fit_normalizer(self.policy, self.dataset)
+            self.ema = EMA(self.policy, cfg.ema_power, cfg.ema_max)
+        end = cfg.steps if steps is None else min(cfg.steps, self.step + steps)
+        metrics = {}
+        bar = tqdm(total=end, initial=self.step, desc="train", unit="step", disable=not self.progress)
+        t0, window = time.time(), []
+        while self.step < end:
+            loss = self.train_step()
+            self.history.append(loss)
+            window.append(loss)
+            bar.update(1)
+            if self.step % cfg.log_every == 0 or self.step == end:
+                metrics = {"train/loss": sum(window) / len(window), "train/lr": self.scheduler.get_last_lr()[0],
+                           "train/steps_per_s": len(window) / max(1e-9, time.time() - t0)}
+                bar.set_postfix(loss=f"{metrics['train/loss']:.4f}")
+                self._log(metrics)
+                t0, window = time.time(), []
+            if self.step % cfg.checkpoint_every == 0 or self.step == end:
+                self.save()
+            if self.eval_fn is not None and self.rank == 0 and (
+                    (cfg.eval_every and self.step % cfg.eval_every == 0) or self.step == cfg.steps):
+                result = self.eval_fn(self.ema.model)
+                self._log({f"eval/{k}": v for k, v in result.items() if isinstance(v, (int, float))})
+                metrics.update({f"eval/{k}": v for k, v in result.items()})
+        bar.close()
+        return metrics
+
+    def _log(self, metrics: dict):
+        if self.logger is None or self.rank != 0:
+            return
+        for k, v in metrics.items():
+            if isinstance(v, (int, float)):
+                self.logger.log_scalar(k, float(v), step=self.step)
+
+
+def make_logger(kind: str, out: Path, name: str = "cdp"):
+    """A TorchRL logger: ``csv`` (default), ``tensorboard`` or ``wandb`` (when installed), or ``none``."""
+    if kind == "none":
+        return None
+    from torchrl.record.loggers import get_logger
+
+    return get_logger(kind, logger_name=str(out), experiment_name=name)
+
+
+def main(argv=None):
+    """``python -m cdp.train`` (and torchrun) take the arguments of ``cdp train``."""
+    from .cli import main as cli_main
+
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    return cli_main(["train", *argv])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
