@@ -33,9 +33,9 @@ def _paper_presets() -> dict:
         "env": "metaworld/reach", "obs": "state",
         "model": {"history": 8, "n_valid": 8, "n_redundant": 4, "chunk": 4, "d_model": 128, "n_layers": 4,
                   "n_heads": 4, "cyclic_period": 32, "dropout": 0.0, "history_noise": 1 / 6},
-        "train": {"steps": 1500, "batch_size": 64, "lr": 1e-3, "warmup_steps": 100, "ema_max": 0.999,
+        "train": {"steps": 3000, "batch_size": 64, "lr": 1e-3, "warmup_steps": 100, "ema_max": 0.999,
                   "checkpoint_every": 500, "log_every": 50},
-        "collect": {"episodes": 20, "max_steps": 100},
+        "collect": {"episodes": 50, "max_steps": 100},
         "eval": {"episodes": 20, "max_steps": 100},
     }
     return presets
@@ -175,7 +175,7 @@ def cmd_train(args, extra_eval=None):
         trainer.resume(ckpt)
     metrics = trainer.fit()
     if trainer.rank == 0:
-        shown = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in metrics.items()
+        shown = {k: (float(f"{v:.4g}") if isinstance(v, float) else v) for k, v in metrics.items()
                  if isinstance(v, (int, float))}
         print(f"trained {trainer.step} steps -> {ckpt}; {shown}")
     return trainer, metrics

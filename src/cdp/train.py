@@ -253,7 +253,19 @@ class Trainer:
                 self._log({f"eval/{k}": v for k, v in result.items() if isinstance(v, (int, float))})
                 metrics.update({f"eval/{k}": v for k, v in result.items()})
         bar.close()
+        if self.world > 1:
+            self._check_ranks_agree()
         return metrics
+
+    def _check_ranks_agree(self):
+        """All ranks must end with the same weights; say so (and fail loudly if not)."""
+        flat = torch.cat([p.detach().reshape(-1).double() for p in self.policy.parameters()])
+        checksum = torch.stack([flat.sum(), (flat * torch.arange(flat.numel(), dtype=torch.float64)).sum()])
+        gathered = [torch.zeros_like(checksum) for _ in range(self.world)]
+        torch.distributed.all_gather(gathered, checksum.to(self.device))
+        print(f"rank {self.rank}: weights checksum {checksum[0].item():.10e} {checksum[1].item():.10e}", flush=True)
+        if any(not torch.equal(gathered[0], g) for g in gathered[1:]):
+            raise RuntimeError("DDP ranks ended with different weights")
 
     def _log(self, metrics: dict):
         if self.logger is None or self.rank != 0:

@@ -1,0 +1,36 @@
+# One virtual environment for everything; torch==2.13.0 is the CPU build our machines carry.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+export MUJOCO_GL ?= egl
+
+.PHONY: install quickstart test test-fast benchmarks tutorials clean
+
+$(BIN)/.installed: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e ".[metaworld,dev]"
+	touch $@
+
+install: $(BIN)/.installed
+
+## The main job: expert demos -> a small CDP -> evaluation on MetaWorld reach (a few minutes on a CPU).
+quickstart: install
+	$(BIN)/cdp quickstart --out outputs/quickstart
+
+## The test suite (what CI runs).
+test: install
+	$(BIN)/python -m pytest -q tests
+
+test-fast: install
+	$(BIN)/python -m pytest -q tests -m "not slow"
+
+benchmarks: install
+	$(BIN)/python benchmarks/kv_cache.py
+	$(BIN)/python benchmarks/latency.py
+	$(BIN)/python benchmarks/train_throughput.py
+	$(BIN)/python benchmarks/collector.py
+
+clean:
+	rm -rf $(VENV) outputs

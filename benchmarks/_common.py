@@ -1,0 +1,55 @@
+"""Shared timing, header and plotting helpers for the benchmark scripts."""
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def cpu_name() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def header(dtype: str = "float32") -> str:
+    cmd = " ".join([Path(sys.executable).name, *sys.argv])
+    return (f"- command: `{cmd}`\n- torch {torch.__version__}, threads {torch.get_num_threads()}, dtype {dtype}\n"
+            f"- CPU: {cpu_name()} ({os.cpu_count()} logical cores)\n- date: {time.strftime('%Y-%m-%d %H:%M')}\n")
+
+
+def time_ms(fn, rounds: int = 3, iters: int = 20, warmup: int = 3) -> tuple[float, float, float]:
+    """Median, min and max over ``rounds`` of the mean time of ``iters`` calls, in ms."""
+    for _ in range(warmup):
+        fn()
+    per_round = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(iters):
+            fn()
+        per_round.append((time.perf_counter() - t0) / iters * 1e3)
+    return statistics.median(per_round), min(per_round), max(per_round)
+
+
+def fmt(t) -> str:
+    med, lo, hi = t
+    return f"{med:.1f} ({lo:.1f}-{hi:.1f})"
+
+
+def write(name: str, text: str) -> Path:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / f"{name}.md"
+    path.write_text(text)
+    print(text)
+    return path

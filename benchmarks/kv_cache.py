@@ -1,0 +1,113 @@
+"""Per-AR-step latency of CDP with and without the history cache, against the history length.
+
+    python benchmarks/kv_cache.py [--quick] [--rounds 3] [--iters 20]
+
+Writes benchmarks/results/kv_cache.md and kv_cache.png.
+"""
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from _common import RESULTS, fmt, header, time_ms, write
+from cdp import CDPConfig
+from cdp.modules import DiffusionSampler
+
+
+def ar_step(sampler, cfg, B, use_cache, A=4, T_mem=2):
+    """One AR step in steady state: a full history, the newest n_valid slots not cached yet."""
+    L = cfg.history
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(B, T_mem, cfg.d_model, generator=g)
+    history = torch.randn(B, L, A, generator=g)
+    mask = torch.ones(B, L, dtype=torch.bool)
+    chunk_obs = torch.randn(B, cfg.n_chunks, T_mem, cfg.d_model, generator=g)
+    step = torch.full((B,), 1000, dtype=torch.long)
+    noise = torch.randn(B, cfg.horizon, A, generator=g)
+    past = torch.randn(B, cfg.n_layers, 2, cfg.n_heads, L - min(cfg.n_valid, L), cfg.d_head, generator=g)
+
+    def run():
+        with torch.inference_mode():
+            sampler.sample(obs, history, mask, chunk_obs, step, noise=noise, past_kv=past if use_cache else None)
+
+    return run
+
+
+def predicted(cfg) -> float:
+    """Speed-up the token counts predict: all L + M tokens per step, against M per step plus n_valid once."""
+    K, L, M = cfg.num_inference_steps, cfg.history, cfg.horizon
+    return K * (L + M) / (K * M + min(cfg.n_valid, L))
+
+
+def measure(cfg, B, rounds, iters):
+    torch.manual_seed(0)
+    sampler = DiffusionSampler(action_dim=4, config=cfg).eval()
+    cached = time_ms(ar_step(sampler, cfg, B, True), rounds, iters)
+    uncached = time_ms(ar_step(sampler, cfg, B, False), rounds, iters)
+    return cached, uncached
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--quick", action="store_true", help="a tiny setting (for the test suite)")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--iters", type=int, default=20)
+    args = p.parse_args()
+    histories = [8, 16] if args.quick else [8, 16, 32, 64, 128, 256]
+    batches = [1] if args.quick else [1, 16]
+    size = dict(d_model=32, n_layers=2) if args.quick else dict(d_model=256, n_layers=8)
+    rounds, iters = (1, 2) if args.quick else (args.rounds, args.iters)
+    rows, curves = [], {}
+    for B in batches:
+        for L in histories:
+            cfg = CDPConfig(history=L, chunk=8, n_valid=8, n_redundant=4, n_heads=4, cyclic_period=L + 12,
+                            num_inference_steps=10, dropout=0.0, **size)
+            cached, uncached = measure(cfg, B, rounds, iters)
+            rows.append(("default", B, L, 10, cached, uncached, predicted(cfg)))
+            curves.setdefault(B, []).append((L, cached[0], uncached[0]))
+    official = []
+    for K in ([10] if args.quick else [10, 100]):
+        cfg = CDPConfig(history=32, chunk=8, n_valid=8, n_redundant=0, n_heads=4, cyclic_period=40,
+                        num_inference_steps=K, dropout=0.0, **size)
+        cached, uncached = measure(cfg, 1, rounds, max(2, iters // (K // 10)))
+        official.append(("official size", 1, 32, K, cached, uncached, predicted(cfg)))
+    lines = ["# KV cache: latency of one AR step\n", header(),
+             "- model: width 256, 8 layers, 4 heads; chunk 8; M = 8 valid + 4 redundant targets (official size: "
+             "history 32, 8 targets); times in ms, median (min-max) of rounds of calls\n",
+             "| setting | batch | history L | DDIM steps | cached ms | uncached ms | speed-up | predicted |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, B, L, K, c, u, pred in rows + official:
+        lines.append(f"| {name} | {B} | {L} | {K} | {fmt(c)} | {fmt(u)} | {u[0] / c[0]:.2f}x | {pred:.2f}x |")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for B, pts in curves.items():
+        Ls = [p[0] for p in pts]
+        axes[0].plot(Ls, [p[1] for p in pts], "o-", label=f"cached, batch {B}")
+        axes[0].plot(Ls, [p[2] for p in pts], "s--", label=f"uncached, batch {B}")
+        axes[1].plot(Ls, [p[2] / p[1] for p in pts], "o-", label=f"measured, batch {B}")
+    Ls = [p[0] for p in curves[batches[0]]]
+    axes[1].plot(Ls, [10 * (L + 12) / (10 * 12 + 8) for L in Ls], "k:", label="token count")
+    official_ref = {8: 1.25, 16: 1.51, 32: 1.83, 64: 2.47, 128: 3.56}
+    axes[1].plot(list(official_ref), list(official_ref.values()), "x-", color="gray", label="official code (ref.)")
+    for ax in axes:
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("history length L")
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("ms per AR step")
+    axes[0].set_yscale("log")
+    axes[1].set_ylabel("speed-up of the cache")
+    fig.tight_layout()
+    png = RESULTS / ("kv_cache_quick.png" if args.quick else "kv_cache.png")
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=120)
+    lines.append(f"\n![kv cache]({png.name})\n")
+    write("kv_cache_quick" if args.quick else "kv_cache", "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,122 @@
+"""Training and the CLI: end to end, exact resume, two-process DDP, clear CLI errors."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from cdp import CDPConfig, CausalDiffusionPolicy
+from cdp.cli import main as cli
+from cdp.data import DemoDataset
+from cdp.train import Trainer, TrainConfig
+
+TINY = ["d_model=32", "n_layers=1", "history=8", "n_valid=4", "n_redundant=0", "chunk=4", "cyclic_period=16",
+        "batch_size=8", "warmup_steps=2", "log_every=1", "checkpoint_every=2"]
+
+
+@pytest.fixture(scope="module")
+def reach_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "reach"
+    assert cli(["collect", "--env", "metaworld/reach", "--obs", "state", "--episodes", "2", "--max-steps", "60",
+                "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_collect_train_checkpoint_eval_through_the_cli(reach_data, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert cli(["train", "--env", "metaworld/reach", "--obs", "state", "--data", str(reach_data), "--out", str(run),
+                "--steps", "4", "--eval-episodes", "1", "--quiet", "--set", *TINY]) == 0
+    ckpt = run / "checkpoint.pt"
+    assert ckpt.is_file()
+    policy = CausalDiffusionPolicy.load(ckpt)
+    assert policy.config.history == 8 and policy.config.d_model == 32
+    csv = list(run.rglob("*.csv"))
+    assert any("train_loss" in p.name or "loss" in p.name for p in csv), f"CSV logs: {csv}"
+    assert cli(["eval", "--checkpoint", str(ckpt), "--episodes", "2", "--max-steps", "20", "--quiet",
+                "--json", str(tmp_path / "e.json"), "--noise", "0", "0.1"]) == 0
+    report = json.loads((tmp_path / "e.json").read_text())
+    assert [r["noise"] for r in report["results"]] == [0.0, 0.1]
+    assert all(r["episodes"] == 2 and 0 <= r["success_rate"] <= 1 for r in report["results"])
+    printed = capsys.readouterr().out
+    assert "| metaworld/reach | state | 0.1 | 2 |" in printed
+    # The DP baseline is the same code path with history 0.
+    assert cli(["train", "--env", "metaworld/reach", "--data", str(reach_data), "--out", str(tmp_path / "dp"),
+                "--policy", "dp", "--steps", "2", "--eval-episodes", "0", "--quiet", "--set", *TINY]) == 0
+    assert CausalDiffusionPolicy.load(tmp_path / "dp" / "checkpoint.pt").config.history == 0
+
+
+def _trainer(data, out, steps, seed=0):
+    ds = DemoDataset.load(data)
+    cfg = CDPConfig(history=8, n_valid=4, n_redundant=0, chunk=4, d_model=32, n_layers=1, cyclic_period=16, dropout=0.1)
+    from cdp.cli import _build_policy
+    torch.manual_seed(123)  # the same initial weights for every run
+    policy = _build_policy(ds, cfg.to_dict(), "cdp")
+    tcfg = TrainConfig(steps=steps, batch_size=8, warmup_steps=3, log_every=1, checkpoint_every=1000, seed=seed)
+    return Trainer(policy, ds, tcfg, out, progress=False)
+
+
+def test_resume_gives_the_losses_of_an_uninterrupted_run(reach_data, tmp_path):
+    full = _trainer(reach_data, tmp_path / "full", steps=10)
+    full.fit()
+    first = _trainer(reach_data, tmp_path / "cut", steps=10)
+    first.fit(steps=4)
+    assert (tmp_path / "cut" / "checkpoint.pt").exists()
+    resumed = _trainer(reach_data, tmp_path / "cut", steps=10).resume()
+    assert resumed.step == 4
+    resumed.fit()
+    torch.testing.assert_close(torch.tensor(resumed.history), torch.tensor(full.history[4:]), atol=1e-6, rtol=0)
+    for a, b in zip(resumed.ema.model.parameters(), full.ema.model.parameters()):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
+    # A different seed gives other losses: the check above could have failed.
+    other = _trainer(reach_data, tmp_path / "other", steps=10, seed=1)
+    other.fit()
+    assert (torch.tensor(other.history) - torch.tensor(full.history)).abs().max() > 1e-4
+
+
+@pytest.mark.slow
+def test_two_processes_under_torchrun_end_with_identical_weights(reach_data, tmp_path):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           "-m", "cdp.train", "--env", "metaworld/reach", "--data", str(reach_data), "--out", str(tmp_path / "ddp"),
+           "--steps", "3", "--eval-episodes", "0", "--quiet", "--logger", "none", "--set", *TINY]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = sorted(l for l in proc.stdout.splitlines() if "weights checksum" in l)
+    assert [l.split(":")[0] for l in lines] == ["rank 0", "rank 1"]
+    assert lines[0].split(":")[1] == lines[1].split(":")[1]
+    assert (tmp_path / "ddp" / "checkpoint.pt").exists()
+
+
+def _run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "cdp.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def _assert_one_line_error(proc, *needles):
+    assert proc.returncode != 0
+    err = proc.stderr.strip().splitlines()
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert len([l for l in err if l.startswith("cdp: error:")]) == 1, proc.stderr
+    for needle in needles:
+        assert needle in proc.stderr, proc.stderr
+
+
+def test_cli_errors_are_one_clear_line(reach_data, tmp_path):
+    _assert_one_line_error(_run_cli("train", "--env", "metaworld/reach", "--data", str(tmp_path / "nope"), "--out",
+                                    str(tmp_path / "r")), "no such dataset folder", "nope")
+    _assert_one_line_error(_run_cli("train", "--env", "metaworld/fly", "--data", str(reach_data), "--out",
+                                    str(tmp_path / "r")), "unknown env 'metaworld/fly'")
+    _assert_one_line_error(_run_cli("train", "--preset", "moonwalk", "--data", str(reach_data), "--out",
+                                    str(tmp_path / "r")), "unknown preset 'moonwalk'")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00garbage")
+    _assert_one_line_error(_run_cli("eval", "--checkpoint", str(bad)), "bad.pt is not a readable cdp checkpoint")
+    # A dataset whose actions do not fit the env.
+    n = 12
+    frames = TensorDict(observation=torch.randn(n, 39), action=torch.randn(n, 3), episode=torch.zeros(n, dtype=torch.long),
+                        step=torch.arange(n), success=torch.ones(n, 1, dtype=torch.bool), batch_size=[n])
+    DemoDataset(frames, {"env": "metaworld/reach", "obs": "state", "obs_keys": ["observation"]}).save(tmp_path / "a3")
+    _assert_one_line_error(_run_cli("train", "--env", "metaworld/reach", "--data", str(tmp_path / "a3"), "--out",
+                                    str(tmp_path / "r")), "3-d actions", "acts in 4")
