@@ -15,17 +15,17 @@ from cdp import CDPConfig
 from cdp.modules import DiffusionSampler
 
 
-def ar_step(sampler, cfg, B, use_cache, A=4, T_mem=2):
+def ar_step(sampler, cfg, B, use_cache, A=4, T_mem=2, dtype=torch.float32):
     """One AR step in steady state: a full history, the newest n_valid slots not cached yet."""
     L = cfg.history
     g = torch.Generator().manual_seed(0)
-    obs = torch.randn(B, T_mem, cfg.d_model, generator=g)
-    history = torch.randn(B, L, A, generator=g)
+    obs = torch.randn(B, T_mem, cfg.d_model, generator=g).to(dtype)
+    history = torch.randn(B, L, A, generator=g).to(dtype)
     mask = torch.ones(B, L, dtype=torch.bool)
-    chunk_obs = torch.randn(B, cfg.n_chunks, T_mem, cfg.d_model, generator=g)
+    chunk_obs = torch.randn(B, cfg.n_chunks, T_mem, cfg.d_model, generator=g).to(dtype)
     step = torch.full((B,), 1000, dtype=torch.long)
-    noise = torch.randn(B, cfg.horizon, A, generator=g)
-    past = torch.randn(B, cfg.n_layers, 2, cfg.n_heads, L - min(cfg.n_valid, L), cfg.d_head, generator=g)
+    noise = torch.randn(B, cfg.horizon, A, generator=g).to(dtype)
+    past = torch.randn(B, cfg.n_layers, 2, cfg.n_heads, L - min(cfg.n_valid, L), cfg.d_head, generator=g).to(dtype)
 
     def run():
         with torch.inference_mode():

@@ -1,0 +1,65 @@
+"""Time per action chunk: CDP (history 20, cached) against the DP baseline (history 0), equal size.
+
+    python benchmarks/latency.py [--quick]
+
+float32 and bf16 weights, torch.compile off and on. Writes results/latency.md and latency.png.
+"""
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from _common import RESULTS, fmt, header, time_ms, write
+from cdp import CDPConfig
+from cdp.modules import DiffusionSampler
+from kv_cache import ar_step
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--quick", action="store_true")
+    args = p.parse_args()
+    size = dict(d_model=32, n_layers=2) if args.quick else dict(d_model=256, n_layers=8)
+    rounds, iters = (1, 2) if args.quick else (3, 20)
+    rows = []
+    for name, L in (("CDP", 20), ("DP", 0)):
+        for dtype in (torch.float32, torch.bfloat16):
+            for compiled in ((False,) if args.quick else (False, True)):
+                cfg = CDPConfig(history=L, chunk=4, n_valid=8, n_redundant=4, n_heads=4, cyclic_period=32,
+                                dropout=0.0, **size)
+                torch.manual_seed(0)
+                sampler = DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
+                if compiled:
+                    sampler.transformer = torch.compile(sampler.transformer, dynamic=False)
+                run = ar_step(sampler, cfg, 1, use_cache=True, dtype=dtype)
+                try:
+                    t = time_ms(run, rounds, iters, warmup=5 if compiled else 2)
+                except Exception as err:  # a compile failure is a result too
+                    rows.append((name, str(dtype).split(".")[-1], compiled, None, f"failed: {type(err).__name__}"))
+                    continue
+                rows.append((name, str(dtype).split(".")[-1], compiled, t, ""))
+    lines = ["# Latency per action chunk (one AR step, 8 actions)\n", header("float32 / bfloat16 weights"),
+             "- width 256, 8 layers, 4 heads, 8 + 4 targets, 10 DDIM steps, batch 1; CDP: history 20, chunk 4, cached\n",
+             "| policy | dtype | torch.compile | ms per chunk | note |", "|---|---|---|---|---|"]
+    for name, dt, comp, t, note in rows:
+        lines.append(f"| {name} | {dt} | {'on' if comp else 'off'} | {fmt(t) if t else '-'} | {note} |")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    labels = [f"{n}\n{d}{' +compile' if c else ''}" for n, d, c, t, _ in rows if t]
+    ax.bar(labels, [t[0] for *_, t, _ in rows if t])
+    ax.set_ylabel("ms per chunk")
+    ax.tick_params(axis="x", labelsize=7)
+    fig.tight_layout()
+    name = "latency_quick" if args.quick else "latency"
+    fig.savefig(RESULTS / f"{name}.png", dpi=120)
+    lines.append(f"\n![latency]({name}.png)\n")
+    write(name, "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()

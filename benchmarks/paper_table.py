@@ -1,0 +1,180 @@
+"""The paper's MetaWorld comparison at CPU scale: CDP vs DP (state), CDP3 vs DP3 (point clouds),
+and the degraded-observation study (point-cloud noise).
+
+    python benchmarks/paper_table.py [--steps 800] [--threads 1] [--quick]
+
+Both methods of a pair get the same demonstrations (10 per task from the
+scripted expert), encoder, model size, optimiser, steps and evaluation:
+20 episodes at 3 checkpoints, the mean of the best 2 (3D Diffusion
+Policy's protocol, scaled down). Each finished run is recorded in
+``results/paper_table_runs.json`` at once, so an interrupted benchmark
+resumes where it stopped. Writes ``results/paper_table.md`` and
+``paper_table_noise.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from _common import RESULTS, header
+from cdp import CDPConfig
+from cdp.cli import _build_policy
+from cdp.data import DemoDataset, collect_demos
+from cdp.evaluate import evaluate
+from cdp.train import Trainer, TrainConfig
+
+TASKS = ("bin-picking", "box-close", "disassemble", "reach")
+PAPER = {  # Table 1 of the paper: (CDP, DP, CDP3, DP3) success in %
+    "bin-picking": (24, 21, 43, 38), "box-close": (35, 30, 54, 42),
+    "disassemble": (51, 43, 83, 69), "reach": (38, 27, 39, 24),
+}
+NOISE_TASKS = ("reach", "disassemble")  # fixed before any run, not picked from results
+NOISE_LEVELS = (0.0, 0.01, 0.02, 0.04)
+
+
+def model_config(policy: str) -> dict:
+    cfg = dict(history=20, n_valid=8, n_redundant=4, chunk=4, history_noise=1 / 6, d_model=128, n_layers=4, n_heads=4,
+               cyclic_period=32, dropout=0.1, num_inference_steps=10)
+    if policy == "dp":
+        cfg["history"] = 0
+    return cfg
+
+
+def dataset(root: Path, task: str, obs: str, args) -> DemoDataset:
+    path = root / f"{task}-{obs}"
+    if not (path / "meta.json").exists():
+        kw = {"num_points": args.num_points} if obs == "point_cloud" else {}
+        collect_demos(f"metaworld/{task}", obs, episodes=args.demos, seed=0, max_steps=args.max_steps, out=path,
+                      progress=False, **kw)
+    return DemoDataset.load(path)
+
+
+def run_one(task, obs, policy_kind, ds, args, work: Path) -> dict:
+    torch.manual_seed(0)
+    policy = _build_policy(ds, model_config(policy_kind), policy_kind)
+    tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
+                       ema_max=0.999, seed=0, checkpoint_every=args.steps, log_every=100)
+    env_kwargs = ds.meta.get("env_kwargs", {})
+    evals = []
+
+    def eval_fn(p):
+        r = evaluate(p, f"metaworld/{task}", obs, episodes=args.eval_episodes, max_steps=args.max_steps,
+                     env_kwargs=env_kwargs)
+        evals.append(r["success_rate"])
+        return r
+
+    trainer = Trainer(policy, ds, tcfg, work / f"{task}-{obs}-{policy_kind}", progress=False)
+    t0 = time.time()
+    for k in range(1, args.evals + 1):
+        trainer.fit(steps=args.steps * k // args.evals - trainer.step)
+        eval_fn(trainer.ema.model)
+    trainer.save()
+    best = sorted(evals, reverse=True)[: args.best]
+    out = {"task": task, "obs": obs, "policy": policy_kind, "evals": evals, "score": sum(best) / len(best),
+           "seconds": round(time.time() - t0), "final_loss": sum(trainer.history[-50:]) / 50}
+    if obs == "point_cloud" and task in NOISE_TASKS:
+        out["noise"] = {str(n): evaluate(trainer.ema.model, f"metaworld/{task}", obs, episodes=args.eval_episodes,
+                                         max_steps=args.max_steps, noise=n, env_kwargs=env_kwargs)["success_rate"]
+                        for n in NOISE_LEVELS}
+    return out
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--steps", type=int, default=800)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--demos", type=int, default=10)
+    p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument("--num-points", type=int, default=128)
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--evals", type=int, default=3)
+    p.add_argument("--best", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--tasks", nargs="*", default=list(TASKS))
+    p.add_argument("--work", type=Path, default=Path("outputs/paper_table"))
+    p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
+    args = p.parse_args()
+    if args.quick:
+        args.steps, args.demos, args.max_steps, args.eval_episodes, args.evals, args.best = 4, 1, 60, 1, 1, 1
+        args.tasks = ["reach"]
+    torch.set_num_threads(args.threads)
+    name = "paper_table_quick" if args.quick else "paper_table"
+    record = RESULTS / f"{name}_runs.json"
+    runs = json.loads(record.read_text()) if record.exists() else {}
+    for task in args.tasks:
+        for obs in ("state", "point_cloud"):
+            ds = dataset(args.work / "data", task, obs, args)
+            for kind in ("cdp", "dp"):
+                key = f"{task}/{obs}/{kind}"
+                if key in runs:
+                    continue
+                runs[key] = run_one(task, obs, kind, ds, args, args.work)
+                RESULTS.mkdir(parents=True, exist_ok=True)
+                record.write_text(json.dumps(runs, indent=2))
+                print(key, runs[key], flush=True)
+    report(runs, args, name)
+
+
+def report(runs, args, name):
+    def score(task, obs, kind):
+        r = runs.get(f"{task}/{obs}/{kind}")
+        return None if r is None else 100 * r["score"]
+
+    def cell(v):
+        return "-" if v is None else f"{v:.0f}"
+
+    lines = ["# MetaWorld: CDP vs DP, CDP3 vs DP3 (CPU scale)\n", header(),
+             f"- budget: {args.demos} expert demos per task, episodes of {args.max_steps} steps; model width 128, "
+             f"4 layers, 4 heads; history 20, chunk 4, 8 + 4 targets, history noise 1/6 (DP: history 0); "
+             f"{args.steps} steps at batch {args.batch_size}, AdamW lr {args.lr}, EMA; point clouds of "
+             f"{args.num_points} points (+ 4-d robot state)",
+             f"- protocol: {args.eval_episodes} episodes at {args.evals} checkpoints, mean of the best {args.best}; "
+             "one training seed (0); success in %\n",
+             "| task | CDP | DP | paper CDP / DP | CDP3 | DP3 | paper CDP3 / DP3 |", "|---|---|---|---|---|---|---|"]
+    wins = {"state": 0, "point_cloud": 0}
+    for task in args.tasks:
+        c, d = score(task, "state", "cdp"), score(task, "state", "dp")
+        c3, d3 = score(task, "point_cloud", "cdp"), score(task, "point_cloud", "dp")
+        pc, pd, pc3, pd3 = PAPER[task]
+        wins["state"] += c is not None and d is not None and c >= d
+        wins["point_cloud"] += c3 is not None and d3 is not None and c3 >= d3
+        lines.append(f"| {task} | {cell(c)} | {cell(d)} | {pc} / {pd} | {cell(c3)} | {cell(d3)} | {pc3} / {pd3} |")
+    lines.append(f"\nCDP >= DP on {wins['state']} of {len(args.tasks)} tasks; CDP3 >= DP3 on "
+                 f"{wins['point_cloud']} of {len(args.tasks)}.\n")
+    noisy = {k: v for k, v in runs.items() if "noise" in v}
+    if noisy:
+        lines += ["## Point-cloud noise (trained on clean clouds, final checkpoint)\n",
+                  "| task | method | " + " | ".join(f"std {n}" for n in NOISE_LEVELS) + " |",
+                  "|---|---|" + "---|" * len(NOISE_LEVELS)]
+        for key, r in sorted(noisy.items()):
+            label = "CDP3" if r["policy"] == "cdp" else "DP3"
+            lines.append(f"| {r['task']} | {label} | " + " | ".join(f"{100 * r['noise'][str(n)]:.0f}" for n in NOISE_LEVELS) + " |")
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(5, 4))
+        for key, r in sorted(noisy.items()):
+            label = f"{r['task']} {'CDP3' if r['policy'] == 'cdp' else 'DP3'}"
+            ax.plot(NOISE_LEVELS, [100 * r["noise"][str(n)] for n in NOISE_LEVELS],
+                    "o-" if r["policy"] == "cdp" else "s--", label=label)
+        ax.set_xlabel("point-cloud noise std (m)")
+        ax.set_ylabel("success (%)")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(RESULTS / f"{name}_noise.png", dpi=120)
+        lines.append(f"\n![noise]({name}_noise.png)\n")
+    lines.append("\nPer-run details (every evaluation, seconds, final loss): "
+                 f"[{name}_runs.json]({name}_runs.json).\n")
+    (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
