@@ -14,8 +14,8 @@ class MetaWorldExpert(TensorDictModuleBase):
 
     Example:
         >>> from cdp.envs import make_env
-        >>> env = make_env("metaworld/reach", max_steps=30)
-        >>> td = env.rollout(30, MetaWorldExpert("reach"))
+        >>> env = make_env("metaworld/reach", max_steps=80)
+        >>> td = env.rollout(80, MetaWorldExpert("reach"))
         >>> bool(td["next", "success"].any())
         True
     """

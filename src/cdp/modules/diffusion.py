@@ -18,7 +18,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from .transformer import CausalActionTransformer
+from .transformer import CausalActionTransformer, cta_mask
 
 __all__ = ["NoiseSchedule", "DiffusionSampler"]
 
@@ -144,7 +144,9 @@ class DiffusionSampler(TensorDictModuleBase):
         ``l`` history slots; the remaining ``L - l`` slots are computed once,
         in the first step, alongside the targets (the paper's
         ``(L-l+M) x (L+M)`` mask) and every later step attends to the full
-        cache. ``kv`` is the K/V of all L slots, for the next AR step.
+        cache. ``kv`` is the K/V of all L slots, for the next AR step (None
+        when uncached). The targets' VACA memory K/V and the masks are
+        computed once per call, not per step.
         """
         cfg = self.config
         B = obs_tokens.shape[0]
@@ -157,21 +159,33 @@ class DiffusionSampler(TensorDictModuleBase):
         n_new = L if past_kv is None else L - past_kv.shape[-2]
         if n_new % cfg.chunk:
             raise ValueError(f"past_kv: the uncached history ({n_new} slots) must be whole chunks of {cfg.chunk}")
+        net = self.transformer
+        timesteps = self.schedule.timesteps
+        memory_kv = net.target_memory_kv(timesteps, obs_tokens)           # per layer (K, B, H, S, d) x2
+        if past_kv is None:
+            mask = cta_mask(history_mask, cfg.horizon, cfg.chunk)
+        else:
+            first_mask = cta_mask(history_mask, cfg.horizon, cfg.chunk, L - n_new)
+            mask = cta_mask(history_mask, cfg.horizon, cfg.chunk, L)
         empty_hist = history[:, :0]
         empty_obs = history_obs_tokens[:, :0]
-        for i in range(len(self.schedule.timesteps)):
-            t = self.schedule.timesteps[i].expand(B)
+        for i in range(len(timesteps)):
+            t = timesteps[i].expand(B)
+            mem_i = [(k[i], v[i]) for k, v in memory_kv]
             if past_kv is None:
-                pred, kv = self.transformer(x, t, obs_tokens, history, history_mask, history_obs_tokens, step)
+                pred, _ = net(x, t, obs_tokens, history, history_mask, history_obs_tokens, step,
+                              target_memory_kv=mem_i, mask=mask, need_kv=False)
             elif i == 0:
-                pred, new = self.transformer(x, t, obs_tokens, history[:, L - n_new:], history_mask,
-                                             history_obs_tokens[:, (L - n_new) // cfg.chunk:], step,
-                                             past_kv=past_kv)
+                pred, new = net(x, t, obs_tokens, history[:, L - n_new:], history_mask,
+                                history_obs_tokens[:, (L - n_new) // cfg.chunk:], step, past_kv=past_kv,
+                                target_memory_kv=mem_i, mask=first_mask)
                 kv = torch.cat([past_kv, new], dim=-2)                        # (B, layers, 2, H, L, d)
             else:
-                pred, _ = self.transformer(x, t, obs_tokens, empty_hist, history_mask, empty_obs, step,
-                                           past_kv=kv)
+                pred, _ = net(x, t, obs_tokens, empty_hist, history_mask, empty_obs, step, past_kv=kv,
+                              target_memory_kv=mem_i, mask=mask, need_kv=False)
             x = self.schedule.step(pred, i, x)
+        if past_kv is None:
+            kv = None
         return x, kv
 
     def empty_history(self, batch: int, n_tokens: int, device=None, dtype=torch.float32):

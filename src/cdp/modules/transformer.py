@@ -93,7 +93,7 @@ class CausalTemporalAttention(nn.Module):
         >>> cta = CausalTemporalAttention(d_model=32, n_heads=4)
         >>> x = torch.randn(2, 6, 32)
         >>> mask = cta_mask(torch.ones(2, 4, dtype=torch.bool), n_targets=2, chunk=2)
-        >>> y, (k, v) = cta(x, mask)
+        >>> y, k, v = cta(x, mask)
         >>> y.shape, k.shape
         (torch.Size([2, 6, 32]), torch.Size([2, 4, 6, 8]))
     """
@@ -108,7 +108,8 @@ class CausalTemporalAttention(nn.Module):
     def forward(self, x, mask, past_kv=None):
         """x: (B, T, D); mask: (B, T, S+T); past_kv: (k, v), each (B, H, S, d).
 
-        Returns the output (B, T, D) and the queries' own (k, v), each (B, H, T, d).
+        Returns the output (B, T, D) and the queries' own k and v, each
+        (B, H, T, d): three tensors, so a ``TensorDictModule`` can name them.
         """
         B, T, D = x.shape
         H = self.n_heads
@@ -123,7 +124,7 @@ class CausalTemporalAttention(nn.Module):
         p = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask[:, None], dropout_p=p)  # (B, H, T, d)
         y = y.transpose(1, 2).reshape(B, T, D)                                # (B, T, D)
-        return self.proj(y), (k, v)
+        return self.proj(y), k, v
 
 
 class VisualActionCrossAttention(nn.Module):
@@ -144,15 +145,20 @@ class VisualActionCrossAttention(nn.Module):
         self.proj = nn.Linear(d_model, d_model)
         self.dropout = dropout
 
-    def forward(self, x, memory):
-        """x: (N, T, D) queries; memory: (N, S, D). Returns (N, T, D)."""
+    def project(self, memory):
+        """Keys and values of a memory: (N, S, D) -> (k, v), each (N, H, S, d)."""
+        N, S, D = memory.shape
+        H = self.n_heads
+        k, v = self.kv(memory).split(D, dim=2)                                # (N, S, D) x2
+        return (k.view(N, S, H, D // H).transpose(1, 2),                      # (N, H, S, d)
+                v.view(N, S, H, D // H).transpose(1, 2))                      # (N, H, S, d)
+
+    def forward(self, x, memory=None, memory_kv=None):
+        """x: (N, T, D) queries; memory (N, S, D), or its projection ``memory_kv``. Returns (N, T, D)."""
         N, T, D = x.shape
-        S = memory.shape[1]
         H = self.n_heads
         q = self.q(x).view(N, T, H, D // H).transpose(1, 2)                   # (N, H, T, d)
-        k, v = self.kv(memory).split(D, dim=2)                                # (N, S, D) x2
-        k = k.view(N, S, H, D // H).transpose(1, 2)                           # (N, H, S, d)
-        v = v.view(N, S, H, D // H).transpose(1, 2)                           # (N, H, S, d)
+        k, v = self.project(memory) if memory_kv is None else memory_kv       # (N, H, S, d) x2
         p = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, k, v, dropout_p=p)              # (N, H, T, d)
         return self.proj(y.transpose(1, 2).reshape(N, T, D))                  # (N, T, D)
@@ -178,10 +184,11 @@ class CausalActionBlock(nn.Module):
         """x: (B, n_history + M, D), the uncached history then the targets.
 
         history_memory: (B * n_history / chunk, S, D), one memory per history
-        chunk; target_memory: (B, S, D). Returns x and this layer's (k, v) of
-        the history part, each (B, H, n_history, d).
+        chunk; target_memory: (B, S, D), or its VACA projection (k, v).
+        Returns x and this layer's (k, v) of the history part, each
+        (B, H, n_history, d).
         """
-        h, (k, v) = self.cta(self.ln_cta(x), mask, past_kv)
+        h, k, v = self.cta(self.ln_cta(x), mask, past_kv)
         x = x + self.drop(h)
         x = x + self.drop(self._vaca(self.ln_vaca(x), n_history, chunk, history_memory, target_memory))
         x = x + self.mlp(self.ln_mlp(x))
@@ -189,7 +196,10 @@ class CausalActionBlock(nn.Module):
 
     def _vaca(self, x, n_history, chunk, history_memory, target_memory):
         B, T, D = x.shape
-        targets = self.vaca(x[:, n_history:], target_memory)                 # (B, M, D)
+        if isinstance(target_memory, tuple):
+            targets = self.vaca(x[:, n_history:], memory_kv=target_memory)    # (B, M, D)
+        else:
+            targets = self.vaca(x[:, n_history:], target_memory)              # (B, M, D)
         if n_history == 0:
             return targets
         chunks = x[:, :n_history].reshape(-1, chunk, D)                       # (B * n_chunks, c, D)
@@ -287,8 +297,26 @@ class CausalActionTransformer(nn.Module):
         t_emb = self.timestep_embedding(timestep)                             # (N, D)
         return torch.cat([t_emb[:, None], obs_tokens], dim=1)
 
+    def target_memory_kv(self, timesteps, obs_tokens):
+        """Each layer's VACA keys and values of the targets' memory, for every denoising step at once.
+
+        The observation does not change during an AR step and the timesteps
+        are the schedule's, so this is computed once per AR step instead of
+        once per denoising step and layer. Returns, per layer, (k, v) each
+        (K, B, H, 1 + T_mem, d).
+        """
+        K, (B, T, D) = timesteps.shape[0], obs_tokens.shape
+        t_emb = self.timestep_embedding(timesteps)                            # (K, D)
+        memory = torch.cat([t_emb[:, None, None].expand(K, B, 1, D),
+                            obs_tokens[None].expand(K, B, T, D)], dim=2)      # (K, B, 1 + T_mem, D)
+        out = []
+        for block in self.blocks:
+            k, v = block.vaca.project(memory.reshape(K * B, T + 1, D))         # (K * B, H, S, d) x2
+            out.append((k.view(K, B, *k.shape[1:]), v.view(K, B, *v.shape[1:])))
+        return out
+
     def forward(self, targets, timestep, obs_tokens, history, history_mask, history_obs_tokens,
-                step, offset=None, past_kv=None):
+                step, offset=None, past_kv=None, target_memory_kv=None, mask=None, need_kv=True):
         """Predict the clean targets (or their noise) and the history K/V.
 
         Args:
@@ -301,6 +329,10 @@ class CausalActionTransformer(nn.Module):
             step: (B,) env step of the first target.
             offset: (B,) cyclic offset (training) or None.
             past_kv: (B, layers, 2, H, n_cached, d) cached history K/V or None.
+            target_memory_kv: per layer, this step's (k, v) from
+                :meth:`target_memory_kv` (sampling); None computes it here.
+            mask: the CTA mask, when the caller built it already.
+            need_kv: False skips returning the history K/V.
 
         Returns:
             prediction (B, M, A) and the computed history's K/V
@@ -315,17 +347,22 @@ class CausalActionTransformer(nn.Module):
             self.embed(history, step - n_hist, offset),                       # (B, n_hist, D)
             self.embed(targets, step, offset),                                # (B, M, D)
         ], dim=1)                                                             # (B, n_hist + M, D)
-        target_memory = self.memory(timestep, obs_tokens)                     # (B, 1 + T_mem, D)
+        if target_memory_kv is None:
+            target_memory = [self.memory(timestep, obs_tokens)] * len(self.blocks)  # (B, 1 + T_mem, D)
+        else:
+            target_memory = target_memory_kv
         history_memory = None
         if n_hist:
             chunk_obs = history_obs_tokens.reshape(-1, *history_obs_tokens.shape[2:])  # (B * n_chunks, T_mem, D)
             t0 = torch.zeros(chunk_obs.shape[0], dtype=torch.long, device=x.device)
             history_memory = self.memory(t0, chunk_obs)                       # (B * n_chunks, 1 + T_mem, D)
-        mask = cta_mask(history_mask, M, c, n_cached)                         # (B, n_hist + M, L + M)
+        if mask is None:
+            mask = cta_mask(history_mask, M, c, n_cached)                     # (B, n_hist + M, L + M)
         new_kv = []
         for i, block in enumerate(self.blocks):
             past = None if past_kv is None else (past_kv[:, i, 0], past_kv[:, i, 1])
-            x, (k, v) = block(x, n_hist, c, history_memory, target_memory, mask, past)
-            new_kv.append(torch.stack([k, v], dim=1))                         # (B, 2, H, n_hist, d)
+            x, (k, v) = block(x, n_hist, c, history_memory, target_memory[i], mask, past)
+            if need_kv:
+                new_kv.append(torch.stack([k, v], dim=1))                     # (B, 2, H, n_hist, d)
         prediction = self.action_out(self.ln_out(x[:, n_hist:]))              # (B, M, A)
-        return prediction, torch.stack(new_kv, dim=1)                         # (B, layers, 2, H, n_hist, d)
+        return prediction, (torch.stack(new_kv, dim=1) if need_kv else None)  # (B, layers, 2, H, n_hist, d)
