@@ -21,7 +21,7 @@ quickstart: install
 
 ## The test suite (what CI runs).
 test: install
-	$(BIN)/python -m pytest -q tests src/cdp --doctest-modules --nbmake tutorials
+	CDP_TUTORIAL_SMALL=1 $(BIN)/python -m pytest -q tests src/cdp --doctest-modules --nbmake tutorials
 
 test-fast: install
 	$(BIN)/python -m pytest -q tests -m "not slow"

@@ -47,6 +47,23 @@ def fmt(t) -> str:
     return f"{med:.1f} ({lo:.1f}-{hi:.1f})"
 
 
+def save_bars(name: str, labels, values, xlabel: str, horizontal: bool = False) -> str:
+    """A bar chart to ``results/<name>.png``; returns the markdown line that shows it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    (ax.barh if horizontal else ax.bar)(labels, values)
+    (ax.set_xlabel if horizontal else ax.set_ylabel)(xlabel)
+    ax.tick_params(axis="y" if horizontal else "x", labelsize=7)
+    fig.tight_layout()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    fig.savefig(RESULTS / f"{name}.png", dpi=120)
+    return f"\n![{name}]({name}.png)\n"
+
+
 def write(name: str, text: str) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.md"

@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
 from torchrl.envs import SerialEnv
 
-from _common import RESULTS, header, write
+from _common import header, save_bars, write
 from cdp import CDPActor, CDPConfig, CausalDiffusionPolicy
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -71,19 +71,8 @@ def main():
              "| actor | frames/s | vs MLP | state bytes per frame |", "|---|---|---|---|"]
     for name, fps, nbytes in rows:
         lines.append(f"| {name} | {fps:.0f} | {fps / base:.0%} | {nbytes:,} |")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.barh([r[0] for r in rows], [r[1] for r in rows])
-    ax.set_xlabel("frames/s")
-    ax.tick_params(axis="y", labelsize=7)
-    fig.tight_layout()
     name = "collector_quick" if args.quick else "collector"
-    fig.savefig(RESULTS / f"{name}.png", dpi=120)
-    lines.append(f"\n![collector]({name}.png)\n")
+    lines.append(save_bars(name, [r[0] for r in rows], [r[1] for r in rows], "frames/s", horizontal=True))
     write(name, "\n".join(lines) + "\n")
 
 

@@ -10,7 +10,7 @@ import argparse
 
 import torch
 
-from _common import RESULTS, fmt, header, time_ms, write
+from _common import fmt, header, save_bars, time_ms, write
 from cdp import CDPConfig
 from cdp.modules import DiffusionSampler
 from kv_cache import ar_step
@@ -44,20 +44,9 @@ def main():
              "| policy | dtype | torch.compile | ms per chunk | note |", "|---|---|---|---|---|"]
     for name, dt, comp, t, note in rows:
         lines.append(f"| {name} | {dt} | {'on' if comp else 'off'} | {fmt(t) if t else '-'} | {note} |")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    labels = [f"{n}\n{d}{' +compile' if c else ''}" for n, d, c, t, _ in rows if t]
-    ax.bar(labels, [t[0] for *_, t, _ in rows if t])
-    ax.set_ylabel("ms per chunk")
-    ax.tick_params(axis="x", labelsize=7)
-    fig.tight_layout()
     name = "latency_quick" if args.quick else "latency"
-    fig.savefig(RESULTS / f"{name}.png", dpi=120)
-    lines.append(f"\n![latency]({name}.png)\n")
+    lines.append(save_bars(name, [f"{n}\n{d}{' +compile' if c else ''}" for n, d, c, t, _ in rows if t],
+                           [t[0] for *_, t, _ in rows if t], "ms per chunk"))
     write(name, "\n".join(lines) + "\n")
 
 

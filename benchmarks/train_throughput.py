@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import torch
 
-from _common import RESULTS, header, time_ms, write
+from _common import header, save_bars, time_ms, write
 from cdp import CDPConfig, CausalDiffusionPolicy
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -69,18 +68,9 @@ def main():
              "| precision | ms per step | samples/s | achieved GFLOP/s |", "|---|---|---|---|"]
     for name, t in rows:
         lines.append(f"| {name} | {t[0]:.0f} ({t[1]:.0f}-{t[2]:.0f}) | {B / t[0] * 1e3:.0f} | {flops / t[0] / 1e6:.0f} |")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3))
-    ax.bar([r[0] for r in rows] + ["FLOP bound (fp32)"], [r[1][0] for r in rows] + [flops / gf32 / 1e6])
-    ax.set_ylabel("ms per optimiser step")
-    fig.tight_layout()
     name = "train_throughput_quick" if args.quick else "train_throughput"
-    fig.savefig(RESULTS / f"{name}.png", dpi=120)
-    lines.append(f"\n![throughput]({name}.png)\n")
+    lines.append(save_bars(name, [r[0] for r in rows] + ["FLOP bound (fp32)"],
+                           [r[1][0] for r in rows] + [flops / gf32 / 1e6], "ms per optimiser step"))
     write(name, "\n".join(lines) + "\n")
 
 

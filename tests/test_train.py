@@ -120,3 +120,17 @@ def test_cli_errors_are_one_clear_line(reach_data, tmp_path):
     DemoDataset(frames, {"env": "metaworld/reach", "obs": "state", "obs_keys": ["observation"]}).save(tmp_path / "a3")
     _assert_one_line_error(_run_cli("train", "--env", "metaworld/reach", "--data", str(tmp_path / "a3"), "--out",
                                     str(tmp_path / "r")), "3-d actions", "acts in 4")
+
+
+def test_image_task_logs_a_rollout_video(tmp_path):
+    data = tmp_path / "px"
+    assert cli(["collect", "--env", "metaworld/reach", "--obs", "pixels", "--episodes", "1", "--max-steps", "60",
+                "--image-size", "32", "--out", str(data), "--quiet"]) == 0
+    run = tmp_path / "run"
+    assert cli(["train", "--env", "metaworld/reach", "--obs", "pixels", "--data", str(data), "--out", str(run),
+                "--steps", "2", "--eval-episodes", "1", "--quiet", "--set", *TINY]) == 0
+    videos = [p for p in run.rglob("*") if p.is_file() and "rollout" in p.name]
+    assert videos, [str(p) for p in run.rglob("*")]
+    video = torch.load(videos[0], weights_only=True) if videos[0].suffix == ".pt" else None
+    if video is not None:
+        assert video.dim() == 5 and video.shape[2] == 3 and video.shape[-1] == 32

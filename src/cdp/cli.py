@@ -164,7 +164,7 @@ def cmd_train(args, extra_eval=None):
 
     def eval_fn(p):
         return evaluate(p, env_name, obs, episodes=eval_episodes, max_steps=eval_steps, env_kwargs=env_kwargs,
-                        progress=not args.quiet)
+                        progress=not args.quiet, return_frames=obs == "pixels")
 
     logger = make_logger(args.logger, out, name=f"{args.policy}-{env_name.replace('/', '_')}-{obs}")
     run = {"env": env_name, "obs": obs, "data": str(args.data), "policy": args.policy, "preset": args.preset,

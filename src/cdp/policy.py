@@ -21,7 +21,8 @@ CHECKPOINT_FORMAT = "cdp.CausalDiffusionPolicy"
 CHECKPOINT_VERSION = 1
 ACTION = "action"
 # Keys an env may carry that are not observations for the policy.
-_NOT_OBSERVATIONS = {"is_init", "step_count", "success", "done", "terminated", "truncated", "reward"}
+_NOT_OBSERVATIONS = {"is_init", "step_count", "success", "done", "terminated", "truncated", "reward",
+                     "expert_state"}  # privileged state for scripted experts, never a policy input
 
 
 def observation_shapes(observation_spec: Composite, obs_frames: int, keys=None) -> dict:

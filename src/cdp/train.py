@@ -251,6 +251,9 @@ class Trainer:
                     (cfg.eval_every and self.step % cfg.eval_every == 0) or self.step == cfg.steps):
                 result = self.eval_fn(self.ema.model)
                 self._log({f"eval/{k}": v for k, v in result.items() if isinstance(v, (int, float))})
+                frames = result.pop("frames", None)
+                if frames is not None and self.logger is not None:
+                    self.logger.log_video("eval/rollout", frames[None], step=self.step)  # (1, T, C, H, W)
                 metrics.update({f"eval/{k}": v for k, v in result.items()})
         bar.close()
         if self.world > 1:
@@ -279,8 +282,11 @@ def make_logger(kind: str, out: Path, name: str = "cdp"):
     """A TorchRL logger: ``csv`` (default), ``tensorboard`` or ``wandb`` (when installed), or ``none``."""
     if kind == "none":
         return None
-    from torchrl.record.loggers import get_logger
+    from torchrl.record.loggers import CSVLogger, get_logger
 
+    if kind == "csv":
+        # Rollout videos are kept as tensors (.pt): get_logger's MP4 would need torchcodec.
+        return CSVLogger(exp_name=name, log_dir=str(out), video_format="pt")
     return get_logger(kind, logger_name=str(out), experiment_name=name)
 
 
