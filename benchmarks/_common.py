@@ -29,10 +29,17 @@ def header(dtype: str = "float32") -> str:
             f"- CPU: {cpu_name()} ({os.cpu_count()} logical cores)\n- date: {time.strftime('%Y-%m-%d %H:%M')}\n")
 
 
-def time_ms(fn, rounds: int = 3, iters: int = 20, warmup: int = 3) -> tuple[float, float, float]:
-    """Median, min and max over ``rounds`` of the mean time of ``iters`` calls, in ms."""
+def time_ms(fn, rounds: int = 3, iters: int = 20, warmup: int = 3, round_budget_s: float = 3.0) -> tuple[float, float, float]:
+    """Median, min and max over ``rounds`` of the mean time of ``iters`` calls, in ms.
+
+    Calls slower than ``round_budget_s / iters`` get fewer calls a round (at
+    least 3), so a 5-second call does not take 5 minutes to time.
+    """
     for _ in range(warmup):
+        t0 = time.perf_counter()
         fn()
+    one = time.perf_counter() - t0
+    iters = max(3, min(iters, int(round_budget_s / max(one, 1e-9))))
     per_round = []
     for _ in range(rounds):
         t0 = time.perf_counter()

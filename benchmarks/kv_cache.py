@@ -70,11 +70,12 @@ def main():
     for K in ([10] if args.quick else [10, 100]):
         cfg = CDPConfig(history=32, chunk=8, n_valid=8, n_redundant=0, n_heads=4, cyclic_period=40,
                         num_inference_steps=K, dropout=0.0, **size)
-        cached, uncached = measure(cfg, 1, rounds, max(2, iters // (K // 10)))
+        cached, uncached = measure(cfg, 1, rounds, iters)
         official.append(("official size", 1, 32, K, cached, uncached, predicted(cfg)))
     lines = ["# KV cache: latency of one AR step\n", header(),
              "- model: width 256, 8 layers, 4 heads; chunk 8; M = 8 valid + 4 redundant targets (official size: "
-             "history 32, 8 targets); times in ms, median (min-max) of rounds of calls\n",
+             "history 32, 8 targets); times in ms, median (min-max) of 3 rounds of 20 calls (fewer calls, at least 3, "
+             "when a round would pass 3 s)\n",
              "| setting | batch | history L | DDIM steps | cached ms | uncached ms | speed-up | predicted |",
              "|---|---|---|---|---|---|---|---|"]
     for name, B, L, K, c, u, pred in rows + official:
