@@ -63,13 +63,13 @@ class NoiseSchedule(nn.Module):
         self.register_buffer("alphas_prev", alpha_prev, persistent=False)
 
     def add_noise(self, x0, noise, timestep):
-        a = self.alphas_cumprod[timestep].view(-1, *([1] * (x0.dim() - 1)))
+        a = self.alphas_cumprod[timestep].view(-1, *([1] * (x0.dim() - 1))).to(x0.dtype)
         return a.sqrt() * x0 + (1 - a).sqrt() * noise
 
     def step(self, model_output, index: int, x):
         """One DDIM step (eta 0) from inference step ``index`` of ``timesteps``."""
-        a_t = self.alphas_cumprod[self.timesteps[index]]
-        a_prev = self.alphas_prev[index]
+        a_t = self.alphas_cumprod[self.timesteps[index]].to(x.dtype)
+        a_prev = self.alphas_prev[index].to(x.dtype)
         if self.prediction_type == "sample":
             x0 = model_output
             eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()

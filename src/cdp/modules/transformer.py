@@ -214,8 +214,8 @@ class SinusoidalEmbedding(nn.Module):
         self.register_buffer("freqs", torch.exp(-math.log(10000) * torch.arange(half) / (half - 1)), persistent=False)
 
     def forward(self, t):
-        arg = t.float()[:, None] * self.freqs[None]                           # (N, D/2)
-        return torch.cat([arg.sin(), arg.cos()], dim=-1)                      # (N, D)
+        arg = t.float()[:, None] * self.freqs.float()[None]                   # (N, D/2)
+        return torch.cat([arg.sin(), arg.cos()], dim=-1).to(self.freqs.dtype)  # (N, D), the model's dtype
 
 
 def cyclic_sinusoids(period: int, dim: int) -> torch.Tensor:
