@@ -98,6 +98,7 @@ def main():
     p.add_argument("--tasks", nargs="*", default=list(TASKS))
     p.add_argument("--work", type=Path, default=Path("outputs/paper_table"))
     p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
+    p.add_argument("--report-only", action="store_true", help="write the table from the runs recorded so far")
     args = p.parse_args()
     if args.quick:
         args.steps, args.demos, args.max_steps, args.eval_episodes, args.evals, args.best = 4, 1, 60, 1, 1, 1
@@ -106,6 +107,8 @@ def main():
     name = "paper_table_quick" if args.quick else "paper_table"
     record = RESULTS / f"{name}_runs.json"
     runs = json.loads(record.read_text()) if record.exists() else {}
+    if args.report_only:
+        return report(runs, args, name)
     for task in args.tasks:
         for obs in ("state", "point_cloud"):
             ds = dataset(args.work / "data", task, obs, args)
@@ -133,6 +136,8 @@ def report(runs, args, name):
              f"4 layers, 4 heads; history 20, chunk 4, 8 + 4 targets, history noise 1/6 (DP: history 0); "
              f"{args.steps} steps at batch {args.batch_size}, AdamW lr {args.lr}, EMA; point clouds of "
              f"{args.num_points} points (+ 4-d robot state)",
+             f"- runs made (and resumed) with `python paper_table.py --steps {args.steps} --batch-size "
+             f"{args.batch_size} --threads 2` in `benchmarks/`; `--report-only` rewrites this table",
              f"- protocol: {args.eval_episodes} episodes at {args.evals} checkpoints, mean of the best {args.best}; "
              "one training seed (0); success in %\n",
              "| task | CDP | DP | paper CDP / DP | CDP3 | DP3 | paper CDP3 / DP3 |", "|---|---|---|---|---|---|---|"]
@@ -144,8 +149,11 @@ def report(runs, args, name):
         wins["state"] += c is not None and d is not None and c >= d
         wins["point_cloud"] += c3 is not None and d3 is not None and c3 >= d3
         lines.append(f"| {task} | {cell(c)} | {cell(d)} | {pc} / {pd} | {cell(c3)} | {cell(d3)} | {pc3} / {pd3} |")
+    done = len(runs)
+    total = 4 * len(args.tasks)
     lines.append(f"\nCDP >= DP on {wins['state']} of {len(args.tasks)} tasks; CDP3 >= DP3 on "
-                 f"{wins['point_cloud']} of {len(args.tasks)}.\n")
+                 f"{wins['point_cloud']} of {len(args.tasks)} ({done} of {total} runs done; '-' = not run yet: "
+                 "the same command resumes).\n")
     noisy = {k: v for k, v in runs.items() if "noise" in v}
     if noisy:
         lines += ["## Point-cloud noise (trained on clean clouds, final checkpoint)\n",
