@@ -156,3 +156,4 @@ def test_env_mismatch_is_caught_when_actor_meets_env(config):
     actor = CDPActor(CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, config))
     with pytest.raises(KeyError, match="make_tensordict_primer"):
         actor(env.reset())
+

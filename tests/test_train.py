@@ -42,8 +42,8 @@ def test_collect_train_checkpoint_eval_through_the_cli(reach_data, tmp_path, cap
     assert all(r["episodes"] == 2 and 0 <= r["success_rate"] <= 1 for r in report["results"])
     printed = capsys.readouterr().out
     assert "| metaworld/reach | state | 0.1 | 2 |" in printed
-    # The DP baseline is the same code path with history 0.
-    assert cli(["train", "--env", "metaworld/reach", "--data", str(reach_data), "--out", str(tmp_path / "dp"),
+    # The DP baseline is the same code path with history 0 (env and obs taken from the dataset).
+    assert cli(["train", "--data", str(reach_data), "--out", str(tmp_path / "dp"),
                 "--policy", "dp", "--steps", "2", "--eval-episodes", "0", "--quiet", "--set", *TINY]) == 0
     assert CausalDiffusionPolicy.load(tmp_path / "dp" / "checkpoint.pt").config.history == 0
 

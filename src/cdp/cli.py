@@ -125,10 +125,11 @@ def cmd_train(args, extra_eval=None):
     from .train import CHECKPOINT, Trainer, TrainConfig, make_logger
 
     preset = _preset(args.preset) if args.preset else {"model": {}, "train": {}}
-    env_name = args.env or preset.get("env")
-    obs = args.obs or preset.get("obs", "state")
+    dataset = DemoDataset.load(args.data)
+    env_name = args.env or preset.get("env") or dataset.meta.get("env")
+    obs = args.obs or preset.get("obs") or dataset.meta.get("obs", "state")
     if env_name is None:
-        raise CLIError("give --env (or a --preset that names one)")
+        raise CLIError("give --env (or a --preset or a dataset that names one)")
     from .envs import _lookup
 
     try:
@@ -141,7 +142,6 @@ def cmd_train(args, extra_eval=None):
         train["steps"] = args.steps
     if args.device:
         train["device"] = args.device
-    dataset = DemoDataset.load(args.data)
     if dataset.meta.get("env") not in (None, env_name):
         raise CLIError(f"dataset {args.data} was made on {dataset.meta['env']}, not {env_name}")
     if dataset.meta.get("obs") not in (None, obs):
@@ -237,6 +237,11 @@ def cmd_quickstart(args):
         preset="quickstart", env=None, obs=None, data=data, out=run, policy=args.policy, set=args.set, steps=args.steps,
         device=args.device, resume=resume, logger="csv", eval_episodes=preset["eval"]["episodes"], quiet=args.quiet))
     rate = metrics.get("eval/success_rate")
+    if rate is None:  # the run had finished before: evaluate its checkpoint again
+        from .evaluate import evaluate
+
+        rate = evaluate(trainer.ema.model, preset["env"], preset["obs"], episodes=preset["eval"]["episodes"],
+                        max_steps=preset["eval"]["max_steps"])["success_rate"]
     minutes = (time.time() - t0) / 60
     print(f"quickstart: success rate {rate:.0%} on {preset['eval']['episodes']} episodes of {preset['env']} "
           f"in {minutes:.1f} min; checkpoint {run / 'checkpoint.pt'}")
