@@ -21,7 +21,6 @@ from pathlib import Path
 import torch
 
 from _common import RESULTS, header
-from cdp import CDPConfig
 from cdp.cli import _build_policy
 from cdp.data import DemoDataset, collect_demos
 from cdp.evaluate import evaluate

@@ -24,7 +24,7 @@ from helpers import window_batch  # noqa: E402
 
 def step_flops(cfg, B, obs_dim=39, T_mem=2):
     """Matmul FLOPs of one forward + backward (3x forward) of the transformer on a batch."""
-    D, L, M, c = cfg.d_model, cfg.history, cfg.horizon, cfg.chunk
+    D, L, M = cfg.d_model, cfg.history, cfg.horizon
     T = L + M
     S = 1 + T_mem
     per_token = 2 * D * (3 * D + D + D + 2 * D + D + 2 * cfg.mlp_ratio * D)  # qkv, proj, q, kv(memory), proj, mlp

@@ -4,7 +4,7 @@ import functools
 import pytest
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, SliceSampler
 from torchrl.envs import ParallelEnv, SerialEnv
 
 from cdp import CDPActor, CDPConfig, CausalDiffusionPolicy
@@ -135,8 +135,6 @@ def test_replay_buffer_drops_state_and_slices_windows(policy):
 
 
 def test_env_mismatch_is_caught_when_actor_meets_env(config):
-    from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv
-    from cdp.envs.transforms import FrameStack
     from torchrl.data import Bounded, Composite, Unbounded
     policy = CausalDiffusionPolicy.from_specs(Composite(observation=Unbounded(shape=(2, 3))),
                                               Bounded(-1, 1, shape=(2,)), config)

@@ -211,7 +211,7 @@ def cmd_eval(args):
                      seed=args.seed, n_envs=args.num_envs, noise=noise, env_kwargs=run.get("env_kwargs", {}),
                      progress=not args.quiet)
         results.append(r)
-    print(f"| env | obs | noise | episodes | success | return | length |\n|---|---|---|---|---|---|---|")
+    print("| env | obs | noise | episodes | success | return | length |\n|---|---|---|---|---|---|---|")
     for r in results:
         print(f"| {r['env']} | {r['obs']} | {r['noise']} | {r['episodes']} | {r['success_rate']:.0%} | "
               f"{r['mean_return']:.1f} | {r['mean_length']:.1f} |")

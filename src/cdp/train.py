@@ -12,13 +12,12 @@ import dataclasses
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from .config import CDPConfig
 from .data import DemoDataset, WindowSampler, fit_normalizer
 from .policy import CausalDiffusionPolicy, atomic_save, read_checkpoint
 

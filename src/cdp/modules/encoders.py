@@ -14,7 +14,6 @@ from __future__ import annotations
 from typing import Mapping
 
 import torch
-import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import nn
 
