@@ -1,6 +1,7 @@
 """Training and the CLI: end to end, exact resume, two-process DDP, clear CLI errors."""
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -84,9 +85,10 @@ def test_two_processes_under_torchrun_end_with_identical_weights(reach_data, tmp
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    lines = sorted(l for l in proc.stdout.splitlines() if "weights checksum" in l)
-    assert [l.split(":")[0] for l in lines] == ["rank 0", "rank 1"]
-    assert lines[0].split(":")[1] == lines[1].split(":")[1]
+    # The two ranks print at the same moment, so their lines may interleave: match, don't split lines.
+    found = sorted(re.findall(r"rank (\d): weights checksum ([-+.\de]+) ([-+.\de]+)", proc.stdout))
+    assert [r for r, *_ in found] == ["0", "1"], proc.stdout[-2000:]
+    assert found[0][1:] == found[1][1:]
     assert (tmp_path / "ddp" / "checkpoint.pt").exists()
 
 
