@@ -60,6 +60,10 @@ def main():
         policy = CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, cfg).eval()
         actor = CDPActor(policy)
         rows.append((label, frames_per_s(env_fn, actor, frames), actor.bytes_per_frame()))
+        if L and not args.quick:
+            policy.optimize_for_inference()  # compiles for the batch of 4 in the warm-up batch
+            rows.append((label + ", optimize_for_inference", frames_per_s(env_fn, actor, frames),
+                         actor.bytes_per_frame()))
         cfg0 = cfg.replace(num_inference_steps=1)
         policy0 = CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, cfg0).eval()
         actor0 = CDPActor(policy0)

@@ -2,7 +2,8 @@
 
     python benchmarks/latency.py [--quick]
 
-float32 and bf16 weights, torch.compile off and on. Writes results/latency.md and latency.png.
+float32 and bf16 weights, eager and ``optimize_for_inference`` (the compiled denoising step with the
+weights frozen in). Writes results/latency.md and latency.png.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ def main():
                 torch.manual_seed(0)
                 sampler = DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
                 if compiled:
-                    sampler.transformer = torch.compile(sampler.transformer, dynamic=False)
+                    sampler.optimize_for_inference()
                 run = ar_step(sampler, cfg, 1, use_cache=True, dtype=dtype)
                 try:
                     t = time_ms(run, rounds, iters, warmup=5 if compiled else 2)
@@ -41,12 +42,12 @@ def main():
                 rows.append((name, str(dtype).split(".")[-1], compiled, t, ""))
     lines = ["# Latency per action chunk (one AR step, 8 actions)\n", header("float32 / bfloat16 weights"),
              "- width 256, 8 layers, 4 heads, 8 + 4 targets, 10 DDIM steps, batch 1; CDP: history 20, chunk 4, cached\n",
-             "| policy | dtype | torch.compile | ms per chunk | note |", "|---|---|---|---|---|"]
+             "| policy | dtype | optimize_for_inference | ms per chunk | note |", "|---|---|---|---|---|"]
     for name, dt, comp, t, note in rows:
         lines.append(f"| {name} | {dt} | {'on' if comp else 'off'} | {fmt(t) if t else '-'} | {note} |")
     name = "latency_quick" if args.quick else "latency"
-    lines.append(save_bars(name, [f"{n}\n{d}{' +compile' if c else ''}" for n, d, c, t, _ in rows if t],
-                           [t[0] for *_, t, _ in rows if t], "ms per chunk"))
+    lines.append(save_bars(name, [f"{n} {d}{' opt.' if c else ''}" for n, d, c, t, _ in rows if t],
+                           [t[0] for *_, t, _ in rows if t], "ms per chunk", horizontal=True))
     write(name, "\n".join(lines) + "\n")
 
 

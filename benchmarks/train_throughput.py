@@ -3,7 +3,7 @@
     python benchmarks/train_throughput.py [--quick]
 
 History 32 + 8 targets (40 tokens a sample), chunk 8, width 256, 8 layers, 4 heads,
-state observations; float32 and bf16 autocast. The FLOP count of the step (matmuls
+state observations; float32 and bf16 autocast, eager and ``torch.compile``d loss. The FLOP count of the step (matmuls
 of the transformer, forward x 3 for forward + backward) is printed beside it.
 Writes results/train_throughput.md and train_throughput.png.
 """
@@ -50,16 +50,20 @@ def main():
     a = torch.randn(1024, 1024)
     gf32 = 2 * 1024 ** 3 / (time_ms(lambda: a @ a, 3, 5)[0] / 1e3) / 1e9
     rows = []
-    for bf16 in (False, True):
-        def step():
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                loss = policy.loss(batch)["loss"]
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+    compiled_loss = torch.compile(policy.loss)  # what TrainConfig(compile=True) does
+    for compiled in ((False,) if args.quick else (False, True)):
+        for bf16 in (False, True):
+            loss_fn = compiled_loss if compiled else policy.loss
 
-        t = time_ms(step, rounds, iters, warmup=2)
-        rows.append(("bf16 autocast" if bf16 else "float32", t))
+            def step():
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    loss = loss_fn(batch)["loss"]
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+
+            t = time_ms(step, rounds, iters, warmup=3 if compiled else 2)
+            rows.append((("bf16 autocast" if bf16 else "float32") + (", torch.compile" if compiled else ""), t))
     flops = step_flops(cfg, B)
     lines = ["# Training throughput\n", header("float32 / bf16 autocast"),
              f"- batch {B}, history 32 + 8 targets, chunk 8, width {cfg.d_model}, {cfg.n_layers} layers, state obs (39-d)",

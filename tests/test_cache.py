@@ -81,3 +81,25 @@ def test_history_changes_the_actions():
     c, _ = sampler.sample(obs, h, half, chunk_obs, step, noise=noise)
     d, _ = sampler.sample(obs, h2, half, chunk_obs, step, noise=noise)
     torch.testing.assert_close(c, d, atol=1e-6, rtol=0)
+
+
+def test_optimize_for_inference_matches_eager():
+    """The compiled, weight-frozen sampler gives the eager sampler's actions, cached and uncached."""
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, n_heads=4,
+                    cyclic_period=16, num_inference_steps=3)
+    torch.manual_seed(0)
+    sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
+    keys = set(sampler.state_dict())
+    eager = {c: run_ar_steps(sampler, cfg, 3, use_cache=c)[0] for c in (True, False)}
+    sampler.optimize_for_inference()
+    assert set(sampler.state_dict()) == keys, "the compiled step must not enter the state dict"
+    for use_cache, ref in eager.items():
+        got, _ = run_ar_steps(sampler, cfg, 3, use_cache=use_cache)
+        for k, (a, b) in enumerate(zip(got, ref)):
+            torch.testing.assert_close(a, b, atol=1e-4, rtol=0, msg=f"use_cache={use_cache}, AR step {k}")
+    # Frozen weights go stale in training: train() drops the compiled step, and sampling is eager again.
+    sampler.train().eval()
+    with torch.no_grad():
+        sampler.transformer.action_out.bias.add_(1.0)
+    moved, _ = run_ar_steps(sampler, cfg, 1, use_cache=True)
+    assert (moved[0] - eager[True][0]).abs().max() > 1e-3

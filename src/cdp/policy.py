@@ -116,6 +116,17 @@ class CausalDiffusionPolicy(TensorDictSequential):
     def sampler(self) -> DiffusionSampler:
         return self.module[1]
 
+    def optimize_for_inference(self) -> "CausalDiffusionPolicy":
+        """Compile the denoising step with the weights frozen in (see :meth:`DiffusionSampler.optimize_for_inference`).
+
+        For deployment and evaluation, after training: about 1.6x faster
+        AR steps at batch 1 on a CPU (``benchmarks/results/kv_cache.md``);
+        each new batch size compiles once.
+        """
+        self.eval()
+        self.sampler.optimize_for_inference()
+        return self
+
     @property
     def obs_keys(self) -> list:
         return list(self.encoder.in_keys)

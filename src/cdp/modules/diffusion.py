@@ -68,8 +68,14 @@ class NoiseSchedule(nn.Module):
 
     def step(self, model_output, index: int, x):
         """One DDIM step (eta 0) from inference step ``index`` of ``timesteps``."""
-        a_t = self.alphas_cumprod[self.timesteps[index]].to(x.dtype)
-        a_prev = self.alphas_prev[index].to(x.dtype)
+        return self.step_between(model_output, self.alphas_cumprod[self.timesteps[index]], self.alphas_prev[index], x)
+
+    def step_between(self, model_output, a_t, a_prev, x):
+        """One DDIM step from cumulative alpha ``a_t`` to ``a_prev`` (0-d tensors).
+
+        Tensors, not a step index, so a compiled denoising step serves every step.
+        """
+        a_t, a_prev = a_t.to(x.dtype), a_prev.to(x.dtype)
         if self.prediction_type == "sample":
             x0 = model_output
             eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()
@@ -111,6 +117,35 @@ class DiffusionSampler(TensorDictModuleBase):
         self.transformer = CausalActionTransformer(action_dim, config)
         self.schedule = NoiseSchedule(config.num_train_timesteps, config.num_inference_steps,
                                       config.prediction_type, config.clip_sample)
+        self._compiled = None
+
+    def optimize_for_inference(self) -> "DiffusionSampler":
+        """Compile the denoising step for sampling, with the weights frozen in (Inductor ``freezing``).
+
+        Freezing turns the weights into constants, so Inductor prepacks them
+        for oneDNN/MKL and folds what depends on them alone; at batch 1 on a
+        CPU that is what moves the latency (see ``benchmarks/results``). The
+        first call of each new input shape compiles (tens of seconds). Only
+        :meth:`sample` uses the compiled step; training, ``loss`` and
+        ``train()`` drop it, and new weights need a new call.
+        """
+        self.eval()
+        compiled = torch.compile(self._denoise, dynamic=False,
+                                 options={"guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe})
+
+        def frozen(*args, **kwargs):
+            # Inductor reads ``freezing`` while it compiles, which happens inside the first call of a shape;
+            # ``torch.compile(options=...)`` does not reach that stage.
+            with torch._inductor.config.patch(freezing=True):
+                return compiled(*args, **kwargs)
+
+        self._compiled = frozen  # a plain function: not a submodule, the state dict stays as it was
+        return self
+
+    def train(self, mode: bool = True):
+        if mode:
+            self._compiled = None  # its weights are frozen in: stale once training changes them
+        return super().train(mode)
 
     def loss(self, targets, obs_tokens, history, history_mask, history_obs_tokens, step,
              generator=None):
@@ -159,9 +194,11 @@ class DiffusionSampler(TensorDictModuleBase):
         n_new = L if past_kv is None else L - past_kv.shape[-2]
         if n_new % cfg.chunk:
             raise ValueError(f"past_kv: the uncached history ({n_new} slots) must be whole chunks of {cfg.chunk}")
-        net = self.transformer
+        denoise = self._denoise if self._compiled is None else self._compiled
         timesteps = self.schedule.timesteps
-        memory_kv = net.target_memory_kv(timesteps, obs_tokens)           # per layer (K, B, H, S, d) x2
+        a_t = self.schedule.alphas_cumprod[timesteps]
+        a_prev = self.schedule.alphas_prev
+        memory_kv = self.transformer.target_memory_kv(timesteps, obs_tokens)  # (K, layers, 2, B, H, S, d)
         if past_kv is None:
             mask = cta_mask(history_mask, cfg.horizon, cfg.chunk)
         else:
@@ -170,23 +207,28 @@ class DiffusionSampler(TensorDictModuleBase):
         empty_hist = history[:, :0]
         empty_obs = history_obs_tokens[:, :0]
         for i in range(len(timesteps)):
-            t = timesteps[i].expand(B)
-            mem_i = [(k[i], v[i]) for k, v in memory_kv]
             if past_kv is None:
-                pred, _ = net(x, t, obs_tokens, history, history_mask, history_obs_tokens, step,
-                              target_memory_kv=mem_i, mask=mask, need_kv=False)
+                x, _ = denoise(x, a_t[i], a_prev[i], obs_tokens, history, history_mask, history_obs_tokens, step,
+                               None, memory_kv[i], mask, False)
             elif i == 0:
-                pred, new = net(x, t, obs_tokens, history[:, L - n_new:], history_mask,
-                                history_obs_tokens[:, (L - n_new) // cfg.chunk:], step, past_kv=past_kv,
-                                target_memory_kv=mem_i, mask=first_mask)
+                x, new = denoise(x, a_t[i], a_prev[i], obs_tokens, history[:, L - n_new:], history_mask,
+                                 history_obs_tokens[:, (L - n_new) // cfg.chunk:], step, past_kv, memory_kv[i],
+                                 first_mask, True)
                 kv = torch.cat([past_kv, new], dim=-2)                        # (B, layers, 2, H, L, d)
             else:
-                pred, _ = net(x, t, obs_tokens, empty_hist, history_mask, empty_obs, step, past_kv=kv,
-                              target_memory_kv=mem_i, mask=mask, need_kv=False)
-            x = self.schedule.step(pred, i, x)
+                x, _ = denoise(x, a_t[i], a_prev[i], obs_tokens, empty_hist, history_mask, empty_obs, step, kv,
+                               memory_kv[i], mask, False)
         if past_kv is None:
             kv = None
         return x, kv
+
+    def _denoise(self, x, a_t, a_prev, obs_tokens, history, history_mask, history_obs_tokens, step, past_kv,
+                 memory_kv, mask, need_kv):
+        """One denoising step: the transformer's prediction, then the DDIM update. The unit that gets compiled."""
+        t = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)  # unused: the memory K/V carry the timestep
+        pred, kv = self.transformer(x, t, obs_tokens, history, history_mask, history_obs_tokens, step,
+                                    past_kv=past_kv, target_memory_kv=memory_kv, mask=mask, need_kv=need_kv)
+        return self.schedule.step_between(pred, a_t, a_prev, x), kv
 
     def empty_history(self, batch: int, n_tokens: int, device=None, dtype=torch.float32):
         """The history of a fresh episode: nothing executed yet."""

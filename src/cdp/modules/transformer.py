@@ -302,18 +302,19 @@ class CausalActionTransformer(nn.Module):
 
         The observation does not change during an AR step and the timesteps
         are the schedule's, so this is computed once per AR step instead of
-        once per denoising step and layer. Returns, per layer, (k, v) each
-        (K, B, H, 1 + T_mem, d).
+        once per denoising step and layer. Returns one tensor
+        (K, layers, 2, B, H, 1 + T_mem, d): a single input per denoising
+        step keeps a compiled step's guards few.
         """
         K, (B, T, D) = timesteps.shape[0], obs_tokens.shape
         t_emb = self.timestep_embedding(timesteps)                            # (K, D)
         memory = torch.cat([t_emb[:, None, None].expand(K, B, 1, D),
                             obs_tokens[None].expand(K, B, T, D)], dim=2)      # (K, B, 1 + T_mem, D)
-        out = []
-        for block in self.blocks:
-            k, v = block.vaca.project(memory.reshape(K * B, T + 1, D))         # (K * B, H, S, d) x2
-            out.append((k.view(K, B, *k.shape[1:]), v.view(K, B, *v.shape[1:])))
-        return out
+        memory = memory.reshape(K * B, T + 1, D)                              # (K * B, S, D)
+        kv = [torch.stack(block.vaca.project(memory)) for block in self.blocks]  # (2, K * B, H, S, d) per layer
+        kv = torch.stack(kv)                                                  # (layers, 2, K * B, H, S, d)
+        kv = kv.view(*kv.shape[:2], K, B, *kv.shape[3:])                      # (layers, 2, K, B, H, S, d)
+        return kv.permute(2, 0, 1, 3, 4, 5, 6)                                # (K, layers, 2, B, H, S, d)
 
     def forward(self, targets, timestep, obs_tokens, history, history_mask, history_obs_tokens,
                 step, offset=None, past_kv=None, target_memory_kv=None, mask=None, need_kv=True):
@@ -329,7 +330,7 @@ class CausalActionTransformer(nn.Module):
             step: (B,) env step of the first target.
             offset: (B,) cyclic offset (training) or None.
             past_kv: (B, layers, 2, H, n_cached, d) cached history K/V or None.
-            target_memory_kv: per layer, this step's (k, v) from
+            target_memory_kv: this step's (layers, 2, B, H, S, d) slice of
                 :meth:`target_memory_kv` (sampling); None computes it here.
             mask: the CTA mask, when the caller built it already.
             need_kv: False skips returning the history K/V.
@@ -350,7 +351,7 @@ class CausalActionTransformer(nn.Module):
         if target_memory_kv is None:
             target_memory = [self.memory(timestep, obs_tokens)] * len(self.blocks)  # (B, 1 + T_mem, D)
         else:
-            target_memory = target_memory_kv
+            target_memory = [(kv[0], kv[1]) for kv in target_memory_kv]       # (B, H, S, d) x2 per layer
         history_memory = None
         if n_hist:
             chunk_obs = history_obs_tokens.reshape(-1, *history_obs_tokens.shape[2:])  # (B * n_chunks, T_mem, D)
