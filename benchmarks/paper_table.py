@@ -1,7 +1,7 @@
 """The paper's MetaWorld comparison at CPU scale: CDP vs DP (state), CDP3 vs DP3 (point clouds),
 and the degraded-observation study (point-cloud noise).
 
-    python benchmarks/paper_table.py [--steps 800] [--threads 1] [--quick]
+    python benchmarks/paper_table.py [--steps 800] [--batch-size 32] [--threads 2] [--quick] [--report-only]
 
 Both methods of a pair get the same demonstrations (10 per task from the
 scripted expert), encoder, model size, optimiser, steps and evaluation:
@@ -85,7 +85,7 @@ def run_one(task, obs, policy_kind, ds, args, work: Path) -> dict:
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--steps", type=int, default=800)
-    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--demos", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=200)
@@ -93,7 +93,7 @@ def main():
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--evals", type=int, default=3)
     p.add_argument("--best", type=int, default=2)
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=int, default=2)
     p.add_argument("--tasks", nargs="*", default=list(TASKS))
     p.add_argument("--work", type=Path, default=Path("outputs/paper_table"))
     p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
@@ -122,13 +122,38 @@ def main():
     report(runs, args, name)
 
 
+def noise_goal(runs) -> list[str]:
+    """The issue's test: CDP3 keeps >= 80 % of its clean success at a noise level where DP3 loses half."""
+    out = []
+    for task in NOISE_TASKS:
+        c, d = runs.get(f"{task}/point_cloud/cdp"), runs.get(f"{task}/point_cloud/dp")
+        if not (c and d and "noise" in c and "noise" in d):
+            continue
+        c0, d0 = c["noise"]["0.0"], d["noise"]["0.0"]
+        halved = [n for n in NOISE_LEVELS[1:] if d0 > 0 and d["noise"][str(n)] <= d0 / 2]
+        if not halved:
+            out.append(f"- {task}: DP3 never loses half of its clean success ({100 * d0:.0f} %) up to std "
+                       f"{NOISE_LEVELS[-1]}, so the test has no level to compare at.")
+            continue
+        n = halved[0]
+        kept = c["noise"][str(n)] / c0 if c0 > 0 else float("nan")
+        verdict = "met" if c0 > 0 and kept >= 0.8 else "not met"
+        out.append(f"- {task}: DP3 halves first at std {n} ({100 * d0:.0f} -> {100 * d['noise'][str(n)]:.0f} %); "
+                   f"CDP3 there: {100 * c0:.0f} -> {100 * c['noise'][str(n)]:.0f} % "
+                   f"({'no clean success to keep' if c0 == 0 else f'{kept:.0%} kept'}): goal {verdict}.")
+    return ["\nGoal (CDP3 keeps >= 80 % of its clean success where DP3 loses half):\n", *out, ""] if out else []
+
+
 def report(runs, args, name):
     def score(task, obs, kind):
         r = runs.get(f"{task}/{obs}/{kind}")
         return None if r is None else 100 * r["score"]
 
-    def cell(v):
-        return "-" if v is None else f"{v:.0f}"
+    def cell(task, obs, kind):
+        r = runs.get(f"{task}/{obs}/{kind}")
+        if r is None:
+            return "-"
+        return f"{100 * r['score']:.0f} ({100 * min(r['evals']):.0f}-{100 * max(r['evals']):.0f})"
 
     lines = ["# MetaWorld: CDP vs DP, CDP3 vs DP3 (CPU scale)\n", header(),
              f"- budget: {args.demos} expert demos per task, episodes of {args.max_steps} steps; model width 128, "
@@ -136,9 +161,12 @@ def report(runs, args, name):
              f"{args.steps} steps at batch {args.batch_size}, AdamW lr {args.lr}, EMA; point clouds of "
              f"{args.num_points} points (+ 4-d robot state)",
              f"- runs made (and resumed) with `python paper_table.py --steps {args.steps} --batch-size "
-             f"{args.batch_size} --threads 2` in `benchmarks/`; `--report-only` rewrites this table",
-             f"- protocol: {args.eval_episodes} episodes at {args.evals} checkpoints, mean of the best {args.best}; "
-             "one training seed (0); success in %\n",
+             f"{args.batch_size}` in `benchmarks/`; `--report-only` rewrites this table from "
+             f"[{name}_runs.json]({name}_runs.json)",
+             f"- protocol: {args.eval_episodes} episodes at {args.evals} checkpoints, mean of the best {args.best} "
+             "(in brackets: the lowest and highest checkpoint); one training seed (0); success in %. With "
+             f"{args.best * args.eval_episodes} episodes a score's binomial standard error is up to "
+             f"{100 * (0.25 / (args.best * args.eval_episodes)) ** 0.5:.0f} points\n",
              "| task | CDP | DP | paper CDP / DP | CDP3 | DP3 | paper CDP3 / DP3 |", "|---|---|---|---|---|---|---|"]
     wins = {"state": 0, "point_cloud": 0}
     for task in args.tasks:
@@ -147,12 +175,13 @@ def report(runs, args, name):
         pc, pd, pc3, pd3 = PAPER[task]
         wins["state"] += c is not None and d is not None and c >= d
         wins["point_cloud"] += c3 is not None and d3 is not None and c3 >= d3
-        lines.append(f"| {task} | {cell(c)} | {cell(d)} | {pc} / {pd} | {cell(c3)} | {cell(d3)} | {pc3} / {pd3} |")
+        lines.append(f"| {task} | {cell(task, 'state', 'cdp')} | {cell(task, 'state', 'dp')} | {pc} / {pd} | "
+                     f"{cell(task, 'point_cloud', 'cdp')} | {cell(task, 'point_cloud', 'dp')} | {pc3} / {pd3} |")
     done = len(runs)
     total = 4 * len(args.tasks)
-    lines.append(f"\nCDP >= DP on {wins['state']} of {len(args.tasks)} tasks; CDP3 >= DP3 on "
-                 f"{wins['point_cloud']} of {len(args.tasks)} ({done} of {total} runs done; '-' = not run yet: "
-                 "the same command resumes).\n")
+    lines.append(f"\nCDP >= DP on {wins['state']} of {len(args.tasks)} tasks (goal: 3 of 4); CDP3 >= DP3 on "
+                 f"{wins['point_cloud']} of {len(args.tasks)} ({done} of {total} runs done"
+                 + ("" if done == total else "; '-' = not run yet: the same command resumes") + ").\n")
     noisy = {k: v for k, v in runs.items() if "noise" in v}
     if noisy:
         lines += ["## Point-cloud noise (trained on clean clouds, final checkpoint)\n",
@@ -177,6 +206,7 @@ def report(runs, args, name):
         fig.tight_layout()
         fig.savefig(RESULTS / f"{name}_noise.png", dpi=120)
         lines.append(f"\n![noise]({name}_noise.png)\n")
+        lines += noise_goal(runs)
     lines.append("\nPer-run details (every evaluation, seconds, final loss): "
                  f"[{name}_runs.json]({name}_runs.json).\n")
     (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")

@@ -123,6 +123,8 @@ class CDPActor(TensorDictModuleBase):
         state = [("cdp", k) for k in self.state_keys]
         self.in_keys = [*policy.obs_keys, *state, "is_init"]
         self.out_keys = ["action", *[("next", *k) for k in state]]
+        # Checked at every step: plain shapes, not specs, which cost more to build than the step's bookkeeping.
+        self._state_shapes = {k: tuple(spec.shape) for k, spec in self.state_specs().items()}
 
     # -- specs ---------------------------------------------------------------
     def state_specs(self) -> dict:
@@ -213,9 +215,8 @@ class CDPActor(TensorDictModuleBase):
         return queue, kv
 
     def _read_state(self, flat: TensorDictBase, B: int, dev) -> dict:
-        specs = self.state_specs()
         state = {}
-        for key, spec in specs.items():
+        for key, shape in self._state_shapes.items():
             value = flat.get(("cdp", key), None)
             if value is None:
                 raise KeyError(
@@ -224,9 +225,9 @@ class CDPActor(TensorDictModuleBase):
                     "auto_register_policy_transforms=True to the collector)."
                 )
             value = value.to(dev)
-            if tuple(value.shape[1:]) != tuple(spec.shape):
+            if tuple(value.shape[1:]) != shape:
                 raise ValueError(f"CDPActor: state ('cdp', {key!r}) has shape {list(value.shape[1:])} per env, "
-                                 f"expected {list(spec.shape)}")
+                                 f"expected {list(shape)}")
             state[key] = value
         is_init = flat.get("is_init", None)
         if is_init is None:

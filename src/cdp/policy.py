@@ -133,7 +133,7 @@ class CausalDiffusionPolicy(TensorDictSequential):
 
     @property
     def device(self) -> torch.device:
-        return next(self.parameters()).device
+        return self.sampler.schedule.alphas_cumprod.device  # a buffer that moves with the module; no parameter walk
 
     @property
     def n_tokens(self) -> int:
