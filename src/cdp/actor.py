@@ -170,12 +170,16 @@ class CDPActor(TensorDictModuleBase):
         need_ar = pos.remainder(cfg.n_valid) == 0
         at_chunk = pos.remainder(cfg.chunk) == 0
         obs_tokens = None
-        if at_chunk.any():
+        if at_chunk.all():  # envs in lockstep: no gather/scatter of rows
+            obs_tokens = policy.encode(flat.select(*policy.obs_keys).to(dev))  # (B, T_mem, D)
+        elif at_chunk.any():
             idx = at_chunk.nonzero().squeeze(-1)
             obs = flat.select(*policy.obs_keys)[idx].to(dev)
             obs_tokens = torch.zeros(B, self.n_tokens, cfg.d_model, device=dev)
             obs_tokens = obs_tokens.index_copy(0, idx, policy.encode(obs))    # (B, T_mem, D)
-        if need_ar.any():
+        if need_ar.all():
+            queue, kv = self._ar_step(None, obs_tokens, hist, mask, chunk_obs, pos, queue, kv)
+        elif need_ar.any():
             idx = need_ar.nonzero().squeeze(-1)
             queue, kv = self._ar_step(idx, obs_tokens, hist, mask, chunk_obs, pos, queue, kv)
         action_n = queue[torch.arange(B, device=dev), pos.remainder(cfg.n_valid)]   # (B, A)
@@ -202,16 +206,25 @@ class CDPActor(TensorDictModuleBase):
         return tensordict.update(out)
 
     def _ar_step(self, idx, obs_tokens, hist, mask, chunk_obs, pos, queue, kv):
+        """An AR step for the envs ``idx`` (None: all of them)."""
         cfg = self.config
         sampler = self.policy.sampler
+
+        def rows(x):
+            return x if idx is None else x[idx]
+
+        def put(x, new):
+            return new if idx is None else x.index_copy(0, idx, new)
+
         past = None
         if self.use_cache:
             # The oldest n_valid slots leave the window; the newest are computed in the first step.
-            past = kv[idx][..., min(cfg.n_valid, cfg.history):, :].to(obs_tokens.dtype)
-        targets, new_kv = sampler.sample(obs_tokens[idx], hist[idx], mask[idx], chunk_obs[idx], pos[idx], past_kv=past)
-        queue = queue.index_copy(0, idx, targets[:, : cfg.n_valid])
+            past = rows(kv)[..., min(cfg.n_valid, cfg.history):, :].to(obs_tokens.dtype)
+        targets, new_kv = sampler.sample(rows(obs_tokens), rows(hist), rows(mask), rows(chunk_obs), rows(pos),
+                                         past_kv=past)
+        queue = put(queue, targets[:, : cfg.n_valid])
         if self.use_cache:
-            kv = kv.index_copy(0, idx, new_kv.to(kv.dtype))
+            kv = put(kv, new_kv.to(kv.dtype))
         return queue, kv
 
     def _read_state(self, flat: TensorDictBase, B: int, dev) -> dict:
