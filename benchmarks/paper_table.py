@@ -95,6 +95,9 @@ def main():
     p.add_argument("--best", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--tasks", nargs="*", default=list(TASKS))
+    p.add_argument("--obs", nargs="*", default=["state", "point_cloud"], choices=["state", "point_cloud"])
+    p.add_argument("--name", default="paper_table", help="results/<name>.md and <name>_runs.json: another budget, "
+                   "another name")
     p.add_argument("--work", type=Path, default=Path("outputs/paper_table"))
     p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
     p.add_argument("--report-only", action="store_true", help="write the table from the runs recorded so far")
@@ -103,13 +106,13 @@ def main():
         args.steps, args.demos, args.max_steps, args.eval_episodes, args.evals, args.best = 4, 1, 60, 1, 1, 1
         args.tasks = ["reach"]
     torch.set_num_threads(args.threads)
-    name = "paper_table_quick" if args.quick else "paper_table"
+    name = "paper_table_quick" if args.quick else args.name
     record = RESULTS / f"{name}_runs.json"
     runs = json.loads(record.read_text()) if record.exists() else {}
     if args.report_only:
         return report(runs, args, name)
     for task in args.tasks:
-        for obs in ("state", "point_cloud"):
+        for obs in args.obs:
             ds = dataset(args.work / "data", task, obs, args)
             for kind in ("cdp", "dp"):
                 key = f"{task}/{obs}/{kind}"
@@ -161,7 +164,9 @@ def report(runs, args, name):
              f"{args.steps} steps at batch {args.batch_size}, AdamW lr {args.lr}, EMA; point clouds of "
              f"{args.num_points} points (+ 4-d robot state)",
              f"- runs made (and resumed) with `python paper_table.py --steps {args.steps} --batch-size "
-             f"{args.batch_size}` in `benchmarks/`; `--report-only` rewrites this table from "
+             f"{args.batch_size}" + ("" if name == "paper_table" else f" --name {name} --tasks {' '.join(args.tasks)}"
+                                     f" --obs {' '.join(args.obs)}") + "` in `benchmarks/`; "
+             "`--report-only` with the same arguments rewrites this table from "
              f"[{name}_runs.json]({name}_runs.json)",
              f"- protocol: {args.eval_episodes} episodes at {args.evals} checkpoints, mean of the best {args.best} "
              "(in brackets: the lowest and highest checkpoint); one training seed (0); success in %. With "
@@ -178,7 +183,7 @@ def report(runs, args, name):
         lines.append(f"| {task} | {cell(task, 'state', 'cdp')} | {cell(task, 'state', 'dp')} | {pc} / {pd} | "
                      f"{cell(task, 'point_cloud', 'cdp')} | {cell(task, 'point_cloud', 'dp')} | {pc3} / {pd3} |")
     done = len(runs)
-    total = 4 * len(args.tasks)
+    total = 2 * len(args.obs) * len(args.tasks)
     lines.append(f"\nCDP >= DP on {wins['state']} of {len(args.tasks)} tasks (goal: 3 of 4); CDP3 >= DP3 on "
                  f"{wins['point_cloud']} of {len(args.tasks)} ({done} of {total} runs done"
                  + ("" if done == total else "; '-' = not run yet: the same command resumes") + ").\n")
