@@ -119,7 +119,7 @@ class CausalDiffusionPolicy(TensorDictSequential):
     def optimize_for_inference(self) -> "CausalDiffusionPolicy":
         """Compile the denoising step with the weights frozen in (see :meth:`DiffusionSampler.optimize_for_inference`).
 
-        For deployment and evaluation, after training: about 1.6x faster
+        For deployment and evaluation, after training: about 1.4x faster
         AR steps at batch 1 on a CPU (``benchmarks/results/kv_cache.md``);
         each new batch size compiles once.
         """

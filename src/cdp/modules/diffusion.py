@@ -125,11 +125,15 @@ class DiffusionSampler(TensorDictModuleBase):
         Freezing turns the weights into constants, so Inductor prepacks them
         for oneDNN/MKL and folds what depends on them alone; at batch 1 on a
         CPU that is what moves the latency (see ``benchmarks/results``). The
-        first call of each new input shape compiles (tens of seconds). Only
-        :meth:`sample` uses the compiled step; training, ``loss`` and
-        ``train()`` drop it, and new weights need a new call.
+        first call of each new input shape compiles (tens of seconds); every
+        batch size is a shape of its own, and past Dynamo's recompile limit
+        (8) a call runs eager again. Only :meth:`sample` uses the compiled
+        step (``loss`` stays eager); ``train()`` drops it, and new weights
+        need a new call.
         """
         self.eval()
+        # The weights are constants from here on, so the module's ~200 tensors need no guards
+        # (checking them cost 150 us a call, a tenth of a denoising step at batch 1).
         compiled = torch.compile(self._denoise, dynamic=False,
                                  options={"guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe})
 
