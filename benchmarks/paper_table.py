@@ -184,8 +184,10 @@ def report(runs, args, name):
                      f"{cell(task, 'point_cloud', 'cdp')} | {cell(task, 'point_cloud', 'dp')} | {pc3} / {pd3} |")
     done = len(runs)
     total = 2 * len(args.obs) * len(args.tasks)
-    lines.append(f"\nCDP >= DP on {wins['state']} of {len(args.tasks)} tasks (goal: 3 of 4); CDP3 >= DP3 on "
-                 f"{wins['point_cloud']} of {len(args.tasks)} ({done} of {total} runs done"
+    n = len(args.tasks)
+    claims = ([f"CDP >= DP on {wins['state']} of {n} tasks (goal: 3 of 4)"] if "state" in args.obs else []) + \
+             ([f"CDP3 >= DP3 on {wins['point_cloud']} of {n}"] if "point_cloud" in args.obs else [])
+    lines.append("\n" + "; ".join(claims) + f" ({done} of {total} runs done"
                  + ("" if done == total else "; '-' = not run yet: the same command resumes") + ").\n")
     noisy = {k: v for k, v in runs.items() if "noise" in v}
     if noisy:
