@@ -97,6 +97,13 @@ def test_optimize_for_inference_matches_eager():
         got, _ = run_ar_steps(sampler, cfg, 3, use_cache=use_cache)
         for k, (a, b) in enumerate(zip(got, ref)):
             torch.testing.assert_close(a, b, atol=1e-4, rtol=0, msg=f"use_cache={use_cache}, AR step {k}")
+    # A second sampler of the same class must not reuse the first one's graph (its weights are baked in).
+    torch.manual_seed(1)
+    other = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
+    other_eager, _ = run_ar_steps(other, cfg, 2, use_cache=True)
+    other.optimize_for_inference()
+    for k, (a, b) in enumerate(zip(run_ar_steps(other, cfg, 2, use_cache=True)[0], other_eager)):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=0, msg=f"second sampler, AR step {k}")
     # Frozen weights go stale in training: train() drops the compiled step, and sampling is eager again.
     sampler.train().eval()
     with torch.no_grad():

@@ -87,6 +87,17 @@ class NoiseSchedule(nn.Module):
         return a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
 
 
+def _identity_guards(entries):
+    """Dynamo guards a frozen denoising step keeps: everything but the module's bookkeeping.
+
+    Checking the module's hooks, attribute dicts and types cost 150 us a call
+    (a tenth of a denoising step at batch 1). The identity guards stay: the
+    weights are baked into the graph, so it is valid for these very tensors
+    only, and another sampler of the same class must compile its own.
+    """
+    return [e.guard_type == "ID_MATCH" or not e.orig_guard.source.is_unspecialized_nn_module() for e in entries]
+
+
 class DiffusionSampler(TensorDictModuleBase):
     """Denoises the M targets with the causal action transformer.
 
@@ -132,10 +143,7 @@ class DiffusionSampler(TensorDictModuleBase):
         need a new call.
         """
         self.eval()
-        # The weights are constants from here on, so the module's ~200 tensors need no guards
-        # (checking them cost 150 us a call, a tenth of a denoising step at batch 1).
-        compiled = torch.compile(self._denoise, dynamic=False,
-                                 options={"guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe})
+        compiled = torch.compile(self._denoise, dynamic=False, options={"guard_filter_fn": _identity_guards})
 
         def frozen(*args, **kwargs):
             # Inductor reads ``freezing`` while it compiles, which happens inside the first call of a shape;
