@@ -237,8 +237,8 @@ class DiffusionSampler(TensorDictModuleBase):
     def _denoise(self, x, a_t, a_prev, obs_tokens, history, history_mask, history_obs_tokens, step, past_kv,
                  memory_kv, mask, need_kv):
         """One denoising step: the transformer's prediction, then the DDIM update. The unit that gets compiled."""
-        t = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)  # unused: the memory K/V carry the timestep
-        pred, kv = self.transformer(x, t, obs_tokens, history, history_mask, history_obs_tokens, step,
+        # No timestep: the targets' memory K/V already carry it.
+        pred, kv = self.transformer(x, None, obs_tokens, history, history_mask, history_obs_tokens, step,
                                     past_kv=past_kv, target_memory_kv=memory_kv, mask=mask, need_kv=need_kv)
         return self.schedule.step_between(pred, a_t, a_prev, x), kv
 

@@ -322,7 +322,8 @@ class CausalActionTransformer(nn.Module):
 
         Args:
             targets: (B, M, A) noisy targets.
-            timestep: (B,) diffusion timesteps of the targets.
+            timestep: (B,) diffusion timesteps of the targets (None when
+                ``target_memory_kv``, which carries them, is given).
             obs_tokens: (B, T_mem, D) the current observation's tokens.
             history: (B, L - n_cached, A) the history actions to compute.
             history_mask: (B, L) which of all L slots hold an action.
