@@ -169,17 +169,19 @@ class CDPActor(TensorDictModuleBase):
         pos = step.squeeze(-1)                                                # (B,)
         need_ar = pos.remainder(cfg.n_valid) == 0
         at_chunk = pos.remainder(cfg.chunk) == 0
+        # One host sync per mask; envs in lockstep (all rows) skip the gather/scatter of rows.
+        n_chunk, n_ar = int(at_chunk.sum()), int(need_ar.sum())
         obs_tokens = None
-        if at_chunk.all():  # envs in lockstep: no gather/scatter of rows
+        if n_chunk == B:
             obs_tokens = policy.encode(flat.select(*policy.obs_keys).to(dev))  # (B, T_mem, D)
-        elif at_chunk.any():
+        elif n_chunk:
             idx = at_chunk.nonzero().squeeze(-1)
             obs = flat.select(*policy.obs_keys)[idx].to(dev)
             obs_tokens = torch.zeros(B, self.n_tokens, cfg.d_model, device=dev)
             obs_tokens = obs_tokens.index_copy(0, idx, policy.encode(obs))    # (B, T_mem, D)
-        if need_ar.all():
+        if n_ar == B:
             queue, kv = self._ar_step(None, obs_tokens, hist, mask, chunk_obs, pos, queue, kv)
-        elif need_ar.any():
+        elif n_ar:
             idx = need_ar.nonzero().squeeze(-1)
             queue, kv = self._ar_step(idx, obs_tokens, hist, mask, chunk_obs, pos, queue, kv)
         action_n = queue[torch.arange(B, device=dev), pos.remainder(cfg.n_valid)]   # (B, A)
