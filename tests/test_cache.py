@@ -1,4 +1,6 @@
 """The exact cache: cached and uncached sampling give the same actions over AR steps."""
+import copy
+
 import pytest
 import torch
 
@@ -15,19 +17,19 @@ def trained_looking(sampler):
     return sampler
 
 
-def run_ar_steps(sampler, cfg, n_ar, use_cache, seed=0, B=3, A=3, T_mem=2):
+def run_ar_steps(sampler, cfg, n_ar, use_cache, seed=0, B=3, A=3, T_mem=2, dtype=torch.float32):
     """Drive the sampler as the actor does: history rolls by n_valid per AR step."""
     g = torch.Generator().manual_seed(seed)
     L, c = cfg.history, cfg.chunk
-    history = torch.zeros(B, L, A)
+    history = torch.zeros(B, L, A, dtype=dtype)
     mask = torch.zeros(B, L, dtype=torch.bool)
-    chunk_obs = torch.zeros(B, L // c, T_mem, cfg.d_model)
-    kv = torch.zeros(B, cfg.n_layers, 2, cfg.n_heads, L, cfg.d_head)
+    chunk_obs = torch.zeros(B, L // c, T_mem, cfg.d_model, dtype=dtype)
+    kv = torch.zeros(B, cfg.n_layers, 2, cfg.n_heads, L, cfg.d_head, dtype=dtype)
     outputs = []
     for k in range(n_ar):
         step = torch.full((B,), k * cfg.n_valid, dtype=torch.long)
-        obs = torch.randn(B, T_mem, cfg.d_model, generator=g)
-        noise = torch.randn(B, cfg.horizon, A, generator=g)
+        obs = torch.randn(B, T_mem, cfg.d_model, generator=g).to(dtype)
+        noise = torch.randn(B, cfg.horizon, A, generator=g).to(dtype)
         past = kv[..., min(cfg.n_valid, L):, :] if use_cache else None
         targets, new_kv = sampler.sample(obs, history, mask, chunk_obs, step, noise=noise, past_kv=past)
         outputs.append(targets)
@@ -35,7 +37,8 @@ def run_ar_steps(sampler, cfg, n_ar, use_cache, seed=0, B=3, A=3, T_mem=2):
             kv = new_kv
         executed = targets[:, : cfg.n_valid]
         # The executed chunks enter the history with the observations seen at their first actions.
-        new_obs = [obs] + [torch.randn(B, T_mem, cfg.d_model, generator=g) for _ in range(cfg.n_valid // c - 1)]
+        new_obs = [obs] + [torch.randn(B, T_mem, cfg.d_model, generator=g).to(dtype)
+                           for _ in range(cfg.n_valid // c - 1)]
         history = torch.cat([history, executed], 1)[:, -L:] if L else history
         mask = torch.cat([mask, torch.ones(B, cfg.n_valid, dtype=torch.bool)], 1)[:, -L:] if L else mask
         if L:
@@ -110,3 +113,39 @@ def test_optimize_for_inference_matches_eager():
         sampler.transformer.action_out.bias.add_(1.0)
     moved, _ = run_ar_steps(sampler, cfg, 1, use_cache=True)
     assert (moved[0] - eager[True][0]).abs().max() > 1e-3
+
+
+def test_bfloat16_sampler_tracks_float32():
+    """bfloat16 weights: the schedule stays float32 and the actions stay close to float32's.
+
+    At t = 0, 1 - alpha is ~1e-4: in bfloat16 it rounds to 0 and the DDIM step
+    divided by it (the actions came out NaN before the fix).
+    """
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, n_heads=4,
+                    cyclic_period=16, num_inference_steps=10, prediction_type="sample")
+    torch.manual_seed(0)
+    sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
+    ref, _ = run_ar_steps(sampler, cfg, 3, use_cache=True)
+    low = copy.deepcopy(sampler).to(torch.bfloat16)
+    assert low.schedule.alphas_cumprod.dtype == torch.float32
+    assert low.transformer.action_out.weight.dtype == torch.bfloat16
+    got, _ = run_ar_steps(low, cfg, 3, use_cache=True, dtype=torch.bfloat16)
+    for k, (a, b) in enumerate(zip(got, ref)):
+        assert a.dtype == torch.bfloat16 and torch.isfinite(a).all(), f"AR step {k}"
+        # Rounding these (sensitive, trained-scale) weights to bfloat16 alone moves the actions by ~0.1.
+        torch.testing.assert_close(a.float(), b, atol=0.25, rtol=0, msg=f"AR step {k}")
+
+
+def test_optimize_for_inference_bfloat16_tracks_float32():
+    """bfloat16 weights on a CPU take the autotuned path (Inductor's GEMM template): still float32's actions."""
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, n_heads=4,
+                    cyclic_period=16, num_inference_steps=3)
+    torch.manual_seed(0)
+    sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
+    ref, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)
+    low = copy.deepcopy(sampler).to(torch.bfloat16).optimize_for_inference()
+    got, _ = run_ar_steps(low, cfg, 2, use_cache=True, dtype=torch.bfloat16)
+    for k, (a, b) in enumerate(zip(got, ref)):
+        assert torch.isfinite(a).all()
+        # Eager bfloat16 is 0.03 off float32 here; a wrong graph would be ~1 off.
+        torch.testing.assert_close(a.float(), b, atol=0.1, rtol=0, msg=f"AR step {k}")

@@ -5,6 +5,7 @@ from .transformer import (
     CausalActionBlock,
     CausalActionTransformer,
     CausalTemporalAttention,
+    Mish,
     VisualActionCrossAttention,
     cta_mask,
 )
@@ -12,5 +13,5 @@ from .transformer import (
 __all__ = [
     "StateEncoder", "ImageEncoder", "PointCloudEncoder", "frame_kind",
     "CausalTemporalAttention", "VisualActionCrossAttention", "CausalActionBlock",
-    "CausalActionTransformer", "cta_mask", "DiffusionSampler", "NoiseSchedule",
+    "CausalActionTransformer", "Mish", "cta_mask", "DiffusionSampler", "NoiseSchedule",
 ]

@@ -62,6 +62,11 @@ class NoiseSchedule(nn.Module):
         alpha_prev = torch.where(prev >= 0, alphas_cumprod[prev.clamp(min=0)], torch.ones(()))
         self.register_buffer("alphas_prev", alpha_prev, persistent=False)
 
+    def _apply(self, fn, recurse=True):
+        # The alphas follow the module's device but stay float32 under ``.to(torch.bfloat16)``:
+        # 1 - alpha at t = 0 is ~1e-4, below bfloat16's resolution near 1, and the DDIM step divides by it.
+        return super()._apply(lambda t: t.to(fn(t).device), recurse)
+
     def add_noise(self, x0, noise, timestep):
         a = self.alphas_cumprod[timestep].view(-1, *([1] * (x0.dim() - 1))).to(x0.dtype)
         return a.sqrt() * x0 + (1 - a).sqrt() * noise
@@ -75,7 +80,8 @@ class NoiseSchedule(nn.Module):
 
         Tensors, not a step index, so a compiled denoising step serves every step.
         """
-        a_t, a_prev = a_t.to(x.dtype), a_prev.to(x.dtype)
+        dtype = x.dtype
+        x, model_output = x.float(), model_output.float()  # in bfloat16, 1 - a_t rounds to 0 at t = 0
         if self.prediction_type == "sample":
             x0 = model_output
             eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()
@@ -84,7 +90,7 @@ class NoiseSchedule(nn.Module):
             x0 = (x - (1 - a_t).sqrt() * eps) / a_t.sqrt()
         if self.clip_sample:
             x0 = x0.clamp(-1.0, 1.0)
-        return a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
+        return (a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps).to(dtype)
 
 
 def _identity_guards(entries):
@@ -135,20 +141,29 @@ class DiffusionSampler(TensorDictModuleBase):
 
         Freezing turns the weights into constants, so Inductor prepacks them
         for oneDNN/MKL and folds what depends on them alone; at batch 1 on a
-        CPU that is what moves the latency (see ``benchmarks/results``). The
-        first call of each new input shape compiles (tens of seconds); every
-        batch size is a shape of its own, and past Dynamo's recompile limit
-        (8) a call runs eager again. Only :meth:`sample` uses the compiled
-        step (``loss`` stays eager); ``train()`` drops it, and new weights
-        need a new call.
+        CPU that is what moves the latency (see ``benchmarks/results``). With
+        bfloat16/float16 weights on a CPU the linear layers are also
+        autotuned against Inductor's C++ GEMM template (``max_autotune``):
+        at a few rows oneDNN's low-precision linear has a fixed cost of
+        ~30 us a call, the template's AMX/AVX-512 micro-kernel ~6 us, which
+        halves the AR step (float32 keeps MKL, which the template does not
+        beat). The first call of each new input shape compiles (tens of
+        seconds, about a minute more with autotuning); every batch size is a
+        shape of its own, and past Dynamo's recompile limit (8) a call runs
+        eager again. Only :meth:`sample` uses the compiled step (``loss``
+        stays eager); ``train()`` drops it, and new weights need a new call.
         """
         self.eval()
         compiled = torch.compile(self._denoise, dynamic=False, options={"guard_filter_fn": _identity_guards})
+        inductor = {"freezing": True}
+        on_cpu = self.schedule.alphas_cumprod.device.type == "cpu"  # a buffer: it moves with the module
+        if on_cpu and any(p.dtype in (torch.bfloat16, torch.float16) for p in self.parameters()):
+            inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN")
 
         def frozen(*args, **kwargs):
-            # Inductor reads ``freezing`` while it compiles, which happens inside the first call of a shape;
-            # ``torch.compile(options=...)`` does not reach that stage.
-            with torch._inductor.config.patch(freezing=True):
+            # Inductor reads its config while it compiles, which happens inside the first call of a shape;
+            # ``torch.compile(options=...)`` does not reach that stage (freezing would silently stay off).
+            with torch._inductor.config.patch(**inductor):
                 return compiled(*args, **kwargs)
 
         self._compiled = frozen  # a plain function: not a submodule, the state dict stays as it was

@@ -28,6 +28,7 @@ __all__ = [
     "CausalTemporalAttention",
     "VisualActionCrossAttention",
     "CausalActionBlock",
+    "Mish",
     "CausalActionTransformer",
 ]
 
@@ -81,6 +82,21 @@ def cta_mask(history_mask: torch.Tensor, n_targets: int, chunk: int, n_cached: i
     return torch.cat([top, bottom], dim=1)                                      # (B, Lq+M, L+M)
 
 
+def _attention(q, k, v, mask=None, dropout_p=0.0):
+    """Scaled dot-product attention, (N, H, T, d) queries against (N, H, S, d) keys and values.
+
+    Training in bfloat16 on a CPU, the attention itself runs in float32: at
+    these lengths PyTorch's bfloat16 flash-attention backward on CPU is
+    3-6x slower than float32's (forward + backward at batch 64, 40 tokens:
+    25 ms against 7.5), and attention is a small share of the FLOPs.
+    """
+    if q.dtype == torch.bfloat16 and q.device.type == "cpu" and torch.is_grad_enabled():
+        with torch.autocast("cpu", enabled=False):
+            y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask, dropout_p=dropout_p)
+        return y.to(q.dtype)
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout_p)
+
+
 class CausalTemporalAttention(nn.Module):
     """Self-attention over actions with the CTA mask and a K/V cache.
 
@@ -122,7 +138,7 @@ class CausalTemporalAttention(nn.Module):
             k_all = torch.cat([past_kv[0], k], dim=2)                         # (B, H, S+T, d)
             v_all = torch.cat([past_kv[1], v], dim=2)                         # (B, H, S+T, d)
         p = self.dropout if self.training else 0.0
-        y = F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask[:, None], dropout_p=p)  # (B, H, T, d)
+        y = _attention(q, k_all, v_all, mask[:, None], p)                      # (B, H, T, d)
         y = y.transpose(1, 2).reshape(B, T, D)                                # (B, T, D)
         return self.proj(y), k, v
 
@@ -160,8 +176,34 @@ class VisualActionCrossAttention(nn.Module):
         q = self.q(x).view(N, T, H, D // H).transpose(1, 2)                   # (N, H, T, d)
         k, v = self.project(memory) if memory_kv is None else memory_kv       # (N, H, S, d) x2
         p = self.dropout if self.training else 0.0
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=p)              # (N, H, T, d)
+        y = _attention(q, k, v, dropout_p=p)                                  # (N, H, T, d)
         return self.proj(y.transpose(1, 2).reshape(N, T, D))                  # (N, T, D)
+
+
+class Mish(nn.Module):
+    """Mish, ``x * tanh(softplus(x))``; compiled, written with one exp instead of three transcendentals.
+
+    ``tanh(log(1 + e^x)) = n / (n + 2)`` with ``n = e^x (e^x + 2)``. Inside
+    ``torch.compile`` that fuses into one kernel with a third of the work of
+    aten's Mish (-70 ms a training step at the official size on a CPU);
+    eager keeps aten's kernel, which is faster than five unfused ops. Above
+    x = 20 the ratio is 1 in float32, so clamping there changes nothing.
+
+    Example:
+        >>> import torch
+        >>> x = torch.linspace(-30, 30, 61)
+        >>> torch.allclose(Mish()(x), torch.nn.functional.mish(x))
+        True
+    """
+
+    def forward(self, x):
+        return _mish_one_exp(x) if torch.compiler.is_compiling() else F.mish(x)
+
+
+def _mish_one_exp(x):
+    e = x.clamp(max=20.0).exp()
+    n = e * (e + 2)
+    return x * n / (n + 2)
 
 
 class CausalActionBlock(nn.Module):
@@ -175,7 +217,7 @@ class CausalActionBlock(nn.Module):
         self.vaca = VisualActionCrossAttention(d_model, n_heads, dropout)
         self.ln_mlp = nn.LayerNorm(d_model)
         self.mlp = nn.Sequential(
-            nn.Linear(d_model, mlp_ratio * d_model), nn.Mish(),
+            nn.Linear(d_model, mlp_ratio * d_model), Mish(),
             nn.Linear(mlp_ratio * d_model, d_model), nn.Dropout(dropout),
         )
         self.drop = nn.Dropout(dropout)
@@ -267,7 +309,7 @@ class CausalActionTransformer(nn.Module):
         self.action_in = nn.Linear(action_dim, D)
         self.temporal_embedding = nn.Parameter(cyclic_sinusoids(config.cyclic_period, D))
         self.timestep_embedding = nn.Sequential(
-            SinusoidalEmbedding(D), nn.Linear(D, 4 * D), nn.Mish(), nn.Linear(4 * D, D)
+            SinusoidalEmbedding(D), nn.Linear(D, 4 * D), Mish(), nn.Linear(4 * D, D)
         )
         self.blocks = nn.ModuleList(
             CausalActionBlock(D, config.n_heads, config.mlp_ratio, config.dropout)
