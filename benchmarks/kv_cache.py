@@ -40,13 +40,13 @@ def predicted(cfg) -> float:
     return K * (L + M) / (K * M + min(cfg.n_valid, L))
 
 
-def measure(cfg, B, rounds, iters, optimized=False):
+def measure(cfg, B, rounds, iters, optimized=False, dtype=torch.float32):
     torch.manual_seed(0)
-    sampler = DiffusionSampler(action_dim=4, config=cfg).eval()
+    sampler = DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
     if optimized:
         sampler.optimize_for_inference()
-    cached = time_ms(ar_step(sampler, cfg, B, True), rounds, iters)
-    uncached = time_ms(ar_step(sampler, cfg, B, False), rounds, iters)
+    cached = time_ms(ar_step(sampler, cfg, B, True, dtype=dtype), rounds, iters)
+    uncached = time_ms(ar_step(sampler, cfg, B, False, dtype=dtype), rounds, iters)
     return cached, uncached
 
 
@@ -72,14 +72,16 @@ def main():
     for K in ([10] if args.quick else [10, 100]):
         cfg = CDPConfig(history=32, chunk=8, n_valid=8, n_redundant=0, n_heads=4, cyclic_period=40,
                         num_inference_steps=K, dropout=0.0, **size)
-        for optimized in (False, True):
-            cached, uncached = measure(cfg, 1, rounds, iters, optimized)
-            name = "official size" + (", optimize_for_inference" if optimized else "")
+        for optimized, dtype in ((False, torch.float32), (True, torch.float32), (True, torch.bfloat16)):
+            cached, uncached = measure(cfg, 1, rounds, iters, optimized, dtype)
+            name = ("official size" + (", optimize_for_inference" if optimized else "")
+                    + (", bf16 weights" if dtype == torch.bfloat16 else ""))
             official.append((name, 1, 32, K, cached, uncached, predicted(cfg)))
     lines = ["# KV cache: latency of one AR step\n", header(),
              "- model: width 256, 8 layers, 4 heads; chunk 8; M = 8 valid + 4 redundant targets (official size: "
              "history 32, 8 targets); `optimize_for_inference` = the sampler's compiled denoising step with "
-             "the weights frozen in (Inductor freezing), for both the cached and the uncached path; "
+             "the weights frozen in (Inductor freezing; with bf16 weights also autotuned against Inductor's "
+             "C++ GEMM template, AMX here), for both the cached and the uncached path; "
              "times in ms, median (min-max) of 3 rounds of 20 calls (fewer calls, at least 3, "
              "when a round would pass 3 s)\n",
              "| setting | batch | history L | DDIM steps | cached ms | uncached ms | speed-up | predicted |",

@@ -45,7 +45,7 @@ def main():
 
     torch.manual_seed(0)
     policy = CausalDiffusionPolicy.from_specs(Composite(observation=Unbounded(shape=(2, 39))), Unbounded(shape=(4,)), cfg)
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, fused=True)  # as cdp.train.Trainer
     batch = window_batch(cfg, {"observation": (39,)}, 4, B, generator=torch.Generator().manual_seed(0))
     a = torch.randn(1024, 1024)
     gf32 = 2 * 1024 ** 3 / (time_ms(lambda: a @ a, 3, 5)[0] / 1e3) / 1e9

@@ -149,3 +149,22 @@ def test_optimize_for_inference_bfloat16_tracks_float32():
         assert torch.isfinite(a).all()
         # Eager bfloat16 is 0.03 off float32 here; a wrong graph would be ~1 off.
         torch.testing.assert_close(a.float(), b, atol=0.1, rtol=0, msg=f"AR step {k}")
+
+
+def test_each_optimised_sampler_compiles_its_own_graphs():
+    """Dynamo's recompile limit counts graphs per code object: optimised samplers must not share one.
+
+    With the limit at 2, a second sampler sharing the first one's code object
+    would find the limit reached and run eager, compiling nothing.
+    """
+    from torch._dynamo.utils import counters
+
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=16, n_layers=1, n_heads=2,
+                    cyclic_period=16, num_inference_steps=2)
+    with torch._dynamo.config.patch(recompile_limit=2):
+        for seed in range(2):
+            torch.manual_seed(seed)
+            sampler = DiffusionSampler(action_dim=3, config=cfg).eval().optimize_for_inference()
+            before = counters["stats"]["unique_graphs"]
+            run_ar_steps(sampler, cfg, 2, use_cache=True)  # two graphs: the first denoising step, the later ones
+            assert counters["stats"]["unique_graphs"] - before == 2, f"sampler {seed} ran eager"

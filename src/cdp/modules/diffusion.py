@@ -12,6 +12,7 @@ saves a heavy runtime dependency.
 from __future__ import annotations
 
 import math
+import types
 
 import torch
 from tensordict import TensorDictBase
@@ -149,16 +150,25 @@ class DiffusionSampler(TensorDictModuleBase):
         halves the AR step (float32 keeps MKL, which the template does not
         beat). The first call of each new input shape compiles (tens of
         seconds, about a minute more with autotuning); every batch size is a
-        shape of its own, and past Dynamo's recompile limit (8) a call runs
-        eager again. Only :meth:`sample` uses the compiled step (``loss``
-        stays eager); ``train()`` drops it, and new weights need a new call.
+        shape of its own, and past Dynamo's recompile limit (8 graphs for
+        this sampler) a call runs eager again. Only :meth:`sample` uses the
+        compiled step (``loss`` stays eager); ``train()`` drops it, and new
+        weights need a new call.
         """
         self.eval()
-        compiled = torch.compile(self._denoise, dynamic=False, options={"guard_filter_fn": _identity_guards})
+        # Dynamo keeps its graphs, and counts them against the recompile limit, per code object: with the
+        # class's own ``_denoise`` every optimised sampler in a process shared 8 graphs, and the third or so
+        # silently ran eager. A copy of the code object gives this sampler a cache (and a limit) of its own,
+        # freed with it.
+        method = type(self)._denoise
+        own = types.FunctionType(method.__code__.replace(), method.__globals__, method.__name__)
+        compiled = torch.compile(types.MethodType(own, self), dynamic=False,
+                                 options={"guard_filter_fn": _identity_guards})
         inductor = {"freezing": True}
         on_cpu = self.schedule.alphas_cumprod.device.type == "cpu"  # a buffer: it moves with the module
         if on_cpu and any(p.dtype in (torch.bfloat16, torch.float16) for p in self.parameters()):
-            inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN")
+            inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN",
+                            autotune_num_choices_displayed=0, max_autotune_report_choices_stats=False)
 
         def frozen(*args, **kwargs):
             # Inductor reads its config while it compiles, which happens inside the first call of a shape;
