@@ -67,7 +67,11 @@ def main():
                             num_inference_steps=10, dropout=0.0, **size)
             cached, uncached = measure(cfg, B, rounds, iters)
             rows.append(("default", B, L, 10, cached, uncached, predicted(cfg)))
-            curves.setdefault(B, []).append((L, cached[0], uncached[0]))
+            curves.setdefault(f"batch {B}", []).append((L, cached[0], uncached[0]))
+            if B == 1 and not args.quick:  # the deployment path: both paths compiled, weights frozen in
+                cached, uncached = measure(cfg, B, rounds, iters, optimized=True)
+                rows.append(("default, optimize_for_inference", B, L, 10, cached, uncached, predicted(cfg)))
+                curves.setdefault("batch 1, optimised", []).append((L, cached[0], uncached[0]))
     official = []
     for K in ([10] if args.quick else [10, 100]):
         cfg = CDPConfig(history=32, chunk=8, n_valid=8, n_redundant=0, n_heads=4, cyclic_period=40,
@@ -94,12 +98,12 @@ def main():
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for B, pts in curves.items():
+    for name, pts in curves.items():
         Ls = [p[0] for p in pts]
-        axes[0].plot(Ls, [p[1] for p in pts], "o-", label=f"cached, batch {B}")
-        axes[0].plot(Ls, [p[2] for p in pts], "s--", label=f"uncached, batch {B}")
-        axes[1].plot(Ls, [p[2] / p[1] for p in pts], "o-", label=f"measured, batch {B}")
-    Ls = [p[0] for p in curves[batches[0]]]
+        axes[0].plot(Ls, [p[1] for p in pts], "o-", label=f"cached, {name}")
+        axes[0].plot(Ls, [p[2] for p in pts], "s--", label=f"uncached, {name}")
+        axes[1].plot(Ls, [p[2] / p[1] for p in pts], "o-", label=f"measured, {name}")
+    Ls = [p[0] for p in curves["batch 1"]]
     axes[1].plot(Ls, [10 * (L + 12) / (10 * 12 + 8) for L in Ls], "k:", label="token count")
     official_ref = {8: 1.25, 16: 1.51, 32: 1.83, 64: 2.47, 128: 3.56}
     axes[1].plot(list(official_ref), list(official_ref.values()), "x-", color="gray", label="official code (ref.)")

@@ -116,15 +116,17 @@ class CausalDiffusionPolicy(TensorDictSequential):
     def sampler(self) -> DiffusionSampler:
         return self.module[1]
 
-    def optimize_for_inference(self) -> "CausalDiffusionPolicy":
+    def optimize_for_inference(self, dtype: torch.dtype | None = None) -> "CausalDiffusionPolicy":
         """Compile the denoising step with the weights frozen in (see :meth:`DiffusionSampler.optimize_for_inference`).
 
-        For deployment and evaluation, after training: about 1.4x faster
-        AR steps at batch 1 on a CPU (``benchmarks/results/kv_cache.md``);
-        each new batch size compiles once.
+        For deployment and evaluation, after training: about 1.5x faster
+        AR steps at batch 1 on a CPU, 2.3x with ``dtype=torch.bfloat16`` on
+        a CPU with AMX (``benchmarks/results/kv_cache.md``), with the policy,
+        the actor and their tensors still float32; each new batch size
+        compiles once.
         """
         self.eval()
-        self.sampler.optimize_for_inference()
+        self.sampler.optimize_for_inference(dtype)
         return self
 
     @property

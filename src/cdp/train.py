@@ -29,7 +29,13 @@ TRAIN_FORMAT = "cdp.TrainCheckpoint"
 
 @dataclass
 class TrainConfig:
-    """Optimisation and bookkeeping settings (defaults: Diffusion Policy's recipe)."""
+    """Optimisation and bookkeeping settings (defaults: Diffusion Policy's recipe).
+
+    ``bf16`` trains under bfloat16 autocast and ``compile`` wraps the loss in
+    ``torch.compile``; together they are the fast setting (at the official
+    size on 2 CPU cores with AMX: 307 ms a step at batch 64, against 735 in
+    float32 eager; ``benchmarks/results/train_throughput.md``).
+    """
 
     steps: int = 20_000
     batch_size: int = 64

@@ -137,24 +137,33 @@ class DiffusionSampler(TensorDictModuleBase):
                                       config.prediction_type, config.clip_sample)
         self._compiled = None
 
-    def optimize_for_inference(self) -> "DiffusionSampler":
+    def optimize_for_inference(self, dtype: torch.dtype | None = None) -> "DiffusionSampler":
         """Compile the denoising step for sampling, with the weights frozen in (Inductor ``freezing``).
 
         Freezing turns the weights into constants, so Inductor prepacks them
         for oneDNN/MKL and folds what depends on them alone; at batch 1 on a
-        CPU that is what moves the latency (see ``benchmarks/results``). With
-        bfloat16/float16 weights on a CPU the linear layers are also
-        autotuned against Inductor's C++ GEMM template (``max_autotune``):
-        at a few rows oneDNN's low-precision linear has a fixed cost of
-        ~30 us a call, the template's AMX/AVX-512 micro-kernel ~6 us, which
-        halves the AR step (float32 keeps MKL, which the template does not
-        beat). The first call of each new input shape compiles (tens of
-        seconds, about a minute more with autotuning); every batch size is a
-        shape of its own, and past Dynamo's recompile limit (8 graphs for
-        this sampler) a call runs eager again. Only :meth:`sample` uses the
+        CPU that is what moves the latency (see ``benchmarks/results``).
+
+        ``dtype=torch.bfloat16`` runs the compiled step in bfloat16 while the
+        module, its state dict and every tensor in and out stay as they are:
+        the step is traced under autocast, and freezing folds the weights'
+        casts, so the graph holds bfloat16 weights. (A module already cast to
+        bfloat16 takes the same path.) In low precision on a CPU the linear
+        layers are also autotuned against Inductor's C++ GEMM template
+        (``max_autotune``): at a few rows oneDNN's bfloat16 linear has a
+        fixed cost of ~30 us a call, the template's AMX micro-kernel 4-15 us,
+        which makes the AR step 1.5x faster than float32's (float32 keeps
+        MKL, which the template does not beat).
+
+        The first call of each new input shape compiles (tens of seconds,
+        about a minute more with autotuning); every batch size is a shape of
+        its own, and past Dynamo's recompile limit (8 graphs for this
+        sampler) a call runs eager again. Only :meth:`sample` uses the
         compiled step (``loss`` stays eager); ``train()`` drops it, and new
         weights need a new call.
         """
+        if dtype not in (None, torch.float32, torch.bfloat16, torch.float16):
+            raise ValueError(f"optimize_for_inference: dtype must be float32, bfloat16 or float16, got {dtype}")
         self.eval()
         # Dynamo keeps its graphs, and counts them against the recompile limit, per code object: with the
         # class's own ``_denoise`` every optimised sampler in a process shared 8 graphs, and the third or so
@@ -164,16 +173,18 @@ class DiffusionSampler(TensorDictModuleBase):
         own = types.FunctionType(method.__code__.replace(), method.__globals__, method.__name__)
         compiled = torch.compile(types.MethodType(own, self), dynamic=False,
                                  options={"guard_filter_fn": _identity_guards})
+        device = self.schedule.alphas_cumprod.device.type  # a buffer: it moves with the module
+        autocast = dtype in (torch.bfloat16, torch.float16)
         inductor = {"freezing": True}
-        on_cpu = self.schedule.alphas_cumprod.device.type == "cpu"  # a buffer: it moves with the module
-        if on_cpu and any(p.dtype in (torch.bfloat16, torch.float16) for p in self.parameters()):
+        if device == "cpu" and (autocast or any(p.dtype in (torch.bfloat16, torch.float16)
+                                                for p in self.parameters())):
             inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN",
                             autotune_num_choices_displayed=0, max_autotune_report_choices_stats=False)
 
         def frozen(*args, **kwargs):
             # Inductor reads its config while it compiles, which happens inside the first call of a shape;
             # ``torch.compile(options=...)`` does not reach that stage (freezing would silently stay off).
-            with torch._inductor.config.patch(**inductor):
+            with torch._inductor.config.patch(**inductor), torch.autocast(device, dtype, enabled=autocast):
                 return compiled(*args, **kwargs)
 
         self._compiled = frozen  # a plain function: not a submodule, the state dict stays as it was
