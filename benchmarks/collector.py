@@ -64,6 +64,9 @@ def main():
             policy.optimize_for_inference()  # compiles for the batch of 4 in the warm-up batch
             rows.append((label + ", optimize_for_inference", frames_per_s(env_fn, actor, frames),
                          actor.bytes_per_frame()))
+            policy.optimize_for_inference(torch.bfloat16)  # the step in bf16, the actor and its state float32
+            rows.append((label + ", optimize_for_inference(bf16)", frames_per_s(env_fn, actor, frames),
+                         actor.bytes_per_frame()))
         cfg0 = cfg.replace(num_inference_steps=1)
         policy0 = CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, cfg0).eval()
         actor0 = CDPActor(policy0)
