@@ -136,3 +136,36 @@ def test_image_task_logs_a_rollout_video(tmp_path):
     video = torch.load(videos[0], weights_only=True) if videos[0].suffix == ".pt" else None
     if video is not None:
         assert video.dim() == 5 and video.shape[2] == 3 and video.shape[-1] == 32
+
+
+def _loss_and_grads(policy, batch, loss_fn=None, bf16=False):
+    policy.zero_grad(set_to_none=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        loss = (loss_fn or policy.loss)(batch, generator=torch.Generator().manual_seed(0))["loss"]
+    loss.backward()
+    return loss.detach(), torch.cat([p.grad.flatten() for p in policy.parameters() if p.grad is not None])
+
+
+def test_bf16_autocast_and_compiled_loss_track_float32():
+    """``TrainConfig(bf16=True)`` and ``compile=True`` train the same model: loss and gradient of float32.
+
+    bf16 runs CTA/VACA attention in float32 on a CPU, the compiled loss uses the one-exp Mish.
+    """
+    from torchrl.data import Composite, Unbounded
+
+    from helpers import window_batch
+
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, n_heads=4,
+                    cyclic_period=16, dropout=0.0)
+    torch.manual_seed(0)
+    policy = CausalDiffusionPolicy.from_specs(Composite(observation=Unbounded(shape=(2, 5))), Unbounded(shape=(3,)),
+                                              cfg)
+    batch = window_batch(cfg, {"observation": (5,)}, 3, 16, generator=torch.Generator().manual_seed(0))
+    loss32, g32 = _loss_and_grads(policy, batch)
+    loss16, g16 = _loss_and_grads(policy, batch, bf16=True)
+    assert abs(loss16 - loss32) < 0.01 * loss32
+    # another batch gives a gradient at cosine 0.96; bfloat16 rounding alone stays above 0.9999
+    assert torch.nn.functional.cosine_similarity(g16, g32, dim=0) > 0.9995
+    lossc, gc = _loss_and_grads(policy, batch, loss_fn=torch.compile(policy.loss))
+    torch.testing.assert_close(lossc, loss32, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(gc, g32, rtol=1e-3, atol=1e-5)
