@@ -11,6 +11,7 @@ saves a heavy runtime dependency.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import types
 
@@ -181,13 +182,15 @@ class DiffusionSampler(TensorDictModuleBase):
             inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN",
                             autotune_num_choices_displayed=0, max_autotune_report_choices_stats=False)
 
-        def frozen(*args, **kwargs):
+        @contextlib.contextmanager
+        def settings():
             # Inductor reads its config while it compiles, which happens inside the first call of a shape;
             # ``torch.compile(options=...)`` does not reach that stage (freezing would silently stay off).
+            # ``sample`` enters this once per call, not per denoising step: a patch costs 15-30 us.
             with torch._inductor.config.patch(**inductor), torch.autocast(device, dtype, enabled=autocast):
-                return compiled(*args, **kwargs)
+                yield
 
-        self._compiled = frozen  # a plain function: not a submodule, the state dict stays as it was
+        self._compiled = (compiled, settings)  # not a submodule: the state dict stays as it was
         return self
 
     def train(self, mode: bool = True):
@@ -242,7 +245,7 @@ class DiffusionSampler(TensorDictModuleBase):
         n_new = L if past_kv is None else L - past_kv.shape[-2]
         if n_new % cfg.chunk:
             raise ValueError(f"past_kv: the uncached history ({n_new} slots) must be whole chunks of {cfg.chunk}")
-        denoise = self._denoise if self._compiled is None else self._compiled
+        denoise, settings = (self._denoise, contextlib.nullcontext) if self._compiled is None else self._compiled
         timesteps = self.schedule.timesteps
         a_t = self.schedule.alphas_cumprod[timesteps]
         a_prev = self.schedule.alphas_prev
@@ -254,18 +257,19 @@ class DiffusionSampler(TensorDictModuleBase):
             mask = cta_mask(history_mask, cfg.horizon, cfg.chunk, L)
         empty_hist = history[:, :0]
         empty_obs = history_obs_tokens[:, :0]
-        for i in range(len(timesteps)):
-            if past_kv is None:
-                x, _ = denoise(x, a_t[i], a_prev[i], obs_tokens, history, history_mask, history_obs_tokens, step,
-                               None, memory_kv[i], mask, False)
-            elif i == 0:
-                x, new = denoise(x, a_t[i], a_prev[i], obs_tokens, history[:, L - n_new:], history_mask,
-                                 history_obs_tokens[:, (L - n_new) // cfg.chunk:], step, past_kv, memory_kv[i],
-                                 first_mask, True)
-                kv = torch.cat([past_kv, new], dim=-2)                        # (B, layers, 2, H, L, d)
-            else:
-                x, _ = denoise(x, a_t[i], a_prev[i], obs_tokens, empty_hist, history_mask, empty_obs, step, kv,
-                               memory_kv[i], mask, False)
+        with settings():
+            for i in range(len(timesteps)):
+                if past_kv is None:
+                    x, _ = denoise(x, a_t[i], a_prev[i], obs_tokens, history, history_mask, history_obs_tokens,
+                                   step, None, memory_kv[i], mask, False)
+                elif i == 0:
+                    x, new = denoise(x, a_t[i], a_prev[i], obs_tokens, history[:, L - n_new:], history_mask,
+                                     history_obs_tokens[:, (L - n_new) // cfg.chunk:], step, past_kv, memory_kv[i],
+                                     first_mask, True)
+                    kv = torch.cat([past_kv, new], dim=-2)                    # (B, layers, 2, H, L, d)
+                else:
+                    x, _ = denoise(x, a_t[i], a_prev[i], obs_tokens, empty_hist, history_mask, empty_obs, step, kv,
+                                   memory_kv[i], mask, False)
         if past_kv is None:
             kv = None
         return x, kv
