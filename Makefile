@@ -4,16 +4,22 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 
-.PHONY: install quickstart test test-fast benchmarks tutorials clean
+.PHONY: install vulkan quickstart test test-fast benchmarks tutorials clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e ".[metaworld,dev]"
+	$(BIN)/python -m pip install -q -e ".[metaworld,maniskill,dev]"
 	touch $@
 
-install: $(BIN)/.installed
+## Mesa 25's lavapipe (a CPU Vulkan driver for SAPIEN / ManiSkill3) into .gl/; nothing system-wide.
+.gl/.complete: tools/setup_vulkan.sh
+	bash tools/setup_vulkan.sh .gl
+
+vulkan: .gl/.complete
+
+install: $(BIN)/.installed vulkan
 
 ## The main job: expert demos -> a small CDP -> evaluation on MetaWorld reach (a few minutes on a CPU).
 quickstart: install
@@ -33,4 +39,4 @@ benchmarks: install
 	$(BIN)/python benchmarks/collector.py
 
 clean:
-	rm -rf $(VENV) outputs
+	rm -rf $(VENV) outputs .gl

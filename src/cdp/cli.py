@@ -29,6 +29,12 @@ def _paper_presets() -> dict:
             # 10 demos x 200 steps at batch 64 is about 94k steps.
             presets[f"{task}-{obs}"] = {"env": f"metaworld/{task}", "obs": obs,
                                         "model": {}, "train": {"steps": 94_000}}
+    # RoboFactory (the paper's appendix): images 64 x 64, clouds of 128 points, history noise 1/2,
+    # 300 epochs. The single-arm ManiSkill stand-ins use the same settings.
+    for env in ("robofactory/lift-barrier", "robofactory/place-food", "maniskill/pick-cube", "maniskill/stack-cube"):
+        for obs in _OBS:
+            presets[f"{env.split('/')[1]}-{obs}"] = {"env": env, "obs": obs, "model": {"history_noise": 0.5},
+                                                    "train": {"steps": 20_000}}
     presets["quickstart"] = {
         "env": "metaworld/reach", "obs": "state",
         "model": {"history": 8, "n_valid": 8, "n_redundant": 4, "chunk": 4, "d_model": 128, "n_layers": 4,
@@ -93,8 +99,15 @@ def _preset(name: str) -> dict:
 def cmd_collect(args):
     from .data import collect_demos, dataset_size_bytes
 
+    from .envs import _lookup, default_max_steps
+
+    try:
+        _lookup(args.env)
+    except ValueError as err:
+        raise CLIError(str(err)) from None
     env_kwargs = {k: v for k, v in (("num_points", args.num_points), ("image_size", args.image_size)) if v}
-    ds = collect_demos(args.env, args.obs, episodes=args.episodes, seed=args.seed, max_steps=args.max_steps,
+    max_steps = args.max_steps or default_max_steps(args.env)
+    ds = collect_demos(args.env, args.obs, episodes=args.episodes, seed=args.seed, max_steps=max_steps,
                        out=args.out, progress=not args.quiet, **env_kwargs)
     rate = ds.meta["expert_success_rate"]
     print(f"kept {ds.n_episodes} episodes ({len(ds)} frames); expert success {rate:.0%} over "
@@ -256,7 +269,7 @@ def _parser():
     c.add_argument("--env", required=True)
     c.add_argument("--obs", default="state", choices=_OBS)
     c.add_argument("--episodes", type=int, default=10)
-    c.add_argument("--max-steps", type=int, default=200)
+    c.add_argument("--max-steps", type=int, default=None, help="episode cap (default: the env's, 200 for MetaWorld)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--num-points", type=int)
     c.add_argument("--image-size", type=int)

@@ -9,20 +9,35 @@ from __future__ import annotations
 
 from typing import Callable
 
-from torchrl.envs import Compose, GymWrapper, InitTracker, StepCounter, TransformedEnv
+from torchrl.envs import Compose, EnvBase, GymWrapper, InitTracker, StepCounter, TransformedEnv
 
 from .transforms import FrameStack, GaussianNoise, LowerResolution, SubsamplePoints
 
-__all__ = ["make_env", "register_env", "list_envs", "policy_observation_shapes", "FrameStack",
+__all__ = ["make_env", "register_env", "list_envs", "default_max_steps", "policy_observation_shapes", "FrameStack",
            "GaussianNoise", "SubsamplePoints", "LowerResolution", "make_expert"]
 
-# name prefix -> (factory(task, obs=, seed=, terminate_on_success=, **kw) -> gymnasium env, tasks, expert factory)
+# name prefix -> (factory(task, obs=, seed=, terminate_on_success=, **kw) -> gymnasium or TorchRL env,
+#                 tasks, expert factory)
 _REGISTRY: dict = {}
+_MAX_STEPS: dict = {}
 
 
-def register_env(prefix: str, factory: Callable, tasks, expert: Callable | None = None) -> None:
-    """Add a simulator: ``make_env(f"{prefix}/{task}")`` will call ``factory(task, ...)``."""
+def register_env(prefix: str, factory: Callable, tasks, expert: Callable | None = None,
+                 max_steps: dict | None = None) -> None:
+    """Add a simulator: ``make_env(f"{prefix}/{task}")`` will call ``factory(task, ...)``.
+
+    ``factory`` returns a gymnasium env (wrapped in TorchRL's ``GymWrapper``) or a TorchRL
+    ``EnvBase``; ``expert(task)`` a TorchRL actor that reads ``"expert_state"``;
+    ``max_steps`` maps a task to its episode cap for collection (default 200).
+    """
     _REGISTRY[prefix] = (factory, tuple(tasks), expert)
+    _MAX_STEPS.update({f"{prefix}/{t}": int(n) for t, n in (max_steps or {}).items()})
+
+
+def default_max_steps(name: str) -> int:
+    """The episode cap ``cdp collect`` uses for ``name`` when none is given."""
+    _lookup(name)
+    return _MAX_STEPS.get(name, 200)
 
 
 def list_envs() -> list[str]:
@@ -67,7 +82,8 @@ def make_env(name: str, obs: str = "state", max_steps: int = 200, seed: int = 0,
         device: where the env's tensors live.
         transforms: extra transforms applied to single frames, before
             stacking (e.g. :class:`GaussianNoise` for the robustness study).
-        **kwargs: simulator options (``image_size``, ``num_points``, ``camera``).
+        **kwargs: simulator options (``image_size``, ``num_points``, ``camera``; ManiSkill3's
+            also ``num_envs`` and ``sim_backend``).
 
     Example:
         >>> env = make_env("metaworld/reach", obs="state", max_steps=50)
@@ -77,8 +93,9 @@ def make_env(name: str, obs: str = "state", max_steps: int = 200, seed: int = 0,
     """
     prefix, task = _lookup(name)
     factory = _REGISTRY[prefix][0]
-    base = GymWrapper(factory(task, obs=obs, seed=seed, terminate_on_success=terminate_on_success, **kwargs),
-                      device=device)
+    base = factory(task, obs=obs, seed=seed, terminate_on_success=terminate_on_success, **kwargs)
+    # A simulator gives a gymnasium env (wrapped here) or a TorchRL env of its own (ManiSkill3's, batched).
+    base = base if isinstance(base, EnvBase) else GymWrapper(base, device=device)
     env = TransformedEnv(base, Compose(*transforms))
     shapes = policy_observation_shapes(env)
     env.append_transform(FrameStack(shapes, obs_frames))
@@ -102,6 +119,28 @@ def _register_builtin():
     from .metaworld import METAWORLD_TASKS, make_metaworld_gym
 
     register_env("metaworld", make_metaworld_gym, METAWORLD_TASKS, MetaWorldExpert)
+
+    # ManiSkill3 imports SAPIEN (and checks for a Vulkan device) only when one of its envs is made.
+    def maniskill(task, **kw):
+        from .maniskill import make_maniskill_env
+
+        return make_maniskill_env(task, **kw)
+
+    def maniskill_expert(task):
+        from .maniskill import make_maniskill_expert
+
+        return make_maniskill_expert(task)
+
+    def robofactory_expert(task):
+        from .maniskill import make_robofactory_expert
+
+        return make_robofactory_expert(task)
+
+    # Caps leave the experts (first success at ~90, ~125, ~95 and ~210 steps) room to finish.
+    register_env("maniskill", maniskill, ("pick-cube", "stack-cube"), maniskill_expert,
+                 max_steps={"pick-cube": 120, "stack-cube": 160})
+    register_env("robofactory", maniskill, ("lift-barrier", "place-food"), robofactory_expert,
+                 max_steps={"lift-barrier": 130, "place-food": 250})
 
 
 _register_builtin()

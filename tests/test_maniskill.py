@@ -1,0 +1,133 @@
+"""ManiSkill3 and the RoboFactory rebuilds: envs in every observation type, experts, batched
+collection with CDPActor, the CLI end to end on lift-barrier, and the missing-Vulkan message."""
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from cdp.cli import main as cli
+from cdp.envs import default_max_steps, list_envs, make_env, make_expert
+
+TASKS = ["robofactory/lift-barrier", "robofactory/place-food", "maniskill/pick-cube", "maniskill/stack-cube"]
+# Per frame: the arms' joints (9 per Panda) beside images and clouds; the action is 8 per arm.
+ARMS = {"robofactory/lift-barrier": 2, "robofactory/place-food": 2, "maniskill/pick-cube": 1,
+        "maniskill/stack-cube": 1}
+
+
+def test_registry_lists_the_maniskill_tasks_with_their_caps():
+    for name in TASKS:
+        assert name in list_envs()
+    assert default_max_steps("robofactory/place-food") > default_max_steps("robofactory/lift-barrier")
+    assert default_max_steps("metaworld/reach") == 200
+
+
+@pytest.mark.parametrize("obs", ["state", "pixels", "point_cloud"])
+@pytest.mark.parametrize("name", TASKS)
+def test_env_resets_and_steps_with_the_keys_the_policy_reads(name, obs):
+    env = make_env(name, obs=obs, max_steps=3, seed=7, **({"image_size": 32} if obs == "pixels" else {}))
+    try:
+        td = env.rollout(3)
+        arms = ARMS[name]
+        assert td["action"].shape == (3, 8 * arms)
+        assert td["next", "success"].shape == (3, 1) and td["next", "success"].dtype == torch.bool
+        assert bool(td["next", "truncated"][-1])  # the step cap
+        if obs == "state":
+            assert td["observation"].shape[:2] == (3, 2) and td["observation"].dtype == torch.float32
+            assert "agent_pos" not in td.keys()
+        else:
+            assert td["agent_pos"].shape == (3, 2, 9 * arms)
+        if obs == "pixels":
+            assert td["pixels"].shape == (3, 2, 3, 32, 32) and td["pixels"].dtype == torch.uint8
+            assert td["pixels"].float().std() > 5  # a scene, not a blank frame
+        if obs == "point_cloud":
+            pc = td["point_cloud"]
+            assert pc.shape == (3, 2, 128, 3)
+            low, high = env.base_env.workspace
+            assert bool(((pc >= low - 1e-4) & (pc <= high + 1e-4)).all())  # cut to the workspace
+            assert torch.unique(pc[0, -1], dim=0).shape[0] > 100  # distinct points, not padding
+        # The same seed gives the same first observation, another seed another layout.
+        key = {"state": "observation", "pixels": "agent_pos", "point_cloud": "point_cloud"}[obs]
+        env.set_seed(7)
+        first = env.reset()
+        env.set_seed(7)
+        again = env.reset()
+        torch.testing.assert_close(first["expert_state"], again["expert_state"])
+        torch.testing.assert_close(first[key], again[key])
+        env.set_seed(8)
+        assert (env.reset()["expert_state"] - first["expert_state"]).abs().max() > 1e-3
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_expert_succeeds_on_fixed_seeds(name):
+    env = make_env(name, obs="state", max_steps=default_max_steps(name))
+    expert = make_expert(name)
+    try:
+        for seed in (0, 1):
+            env.set_seed(seed)
+            td = env.rollout(default_max_steps(name), expert)
+            assert bool(td["next", "success"].any()), f"{name} expert failed on seed {seed}"
+            assert expert.failures == 0
+    finally:
+        env.close()
+
+
+def test_cdp_actor_in_a_collector_over_envs_that_end_at_different_times(small_config):
+    from torchrl.collectors import Collector
+    from torchrl.envs import SerialEnv
+
+    from cdp import CausalDiffusionPolicy
+    from cdp.actor import CDPActor
+
+    # Two lift-barrier envs with different episode caps: their resets fall on different frames.
+    caps = (5, 8)
+    env = SerialEnv(2, [lambda c=c: make_env("robofactory/lift-barrier", obs="point_cloud", max_steps=c, seed=c)
+                        for c in caps])
+    policy = CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, small_config)
+    actor = CDPActor(policy)
+    collector = Collector(env, actor, frames_per_batch=2 * 12, total_frames=2 * 12,
+                          auto_register_policy_transforms=True)
+    try:
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown()
+    batch = batch.reshape(2, -1)
+    for i, cap in enumerate(caps):
+        steps = batch["next", "step_count"][i].reshape(-1).tolist()
+        # Each env counts up to its own cap, then starts again from 1 after its own reset.
+        assert steps[:cap + 1] == list(range(1, cap + 1)) + [1], (i, steps)
+        done = batch["next", "done"][i].reshape(-1)
+        assert done.nonzero().reshape(-1).tolist()[0] == cap - 1
+        # The actor's step counter restarts at each env's own reset.
+        assert int(batch["cdp", "step"][i, cap]) == 0 and int(batch["cdp", "step"][i, cap - 1]) == cap - 1
+        assert torch.isfinite(batch["action"][i]).all()
+    assert not torch.equal(batch["next", "done"][0], batch["next", "done"][1])
+
+
+def test_collect_train_eval_on_lift_barrier_through_the_cli(tmp_path, capsys):
+    data, run = tmp_path / "data", tmp_path / "run"
+    assert cli(["collect", "--env", "robofactory/lift-barrier", "--obs", "point_cloud", "--episodes", "2",
+                "--num-points", "64", "--out", str(data), "--quiet"]) == 0
+    assert "expert success 100%" in capsys.readouterr().out
+    tiny = ["d_model=32", "n_layers=1", "history=8", "n_valid=4", "n_redundant=0", "chunk=4", "cyclic_period=16",
+            "batch_size=8", "warmup_steps=2", "log_every=1", "checkpoint_every=2"]
+    assert cli(["train", "--data", str(data), "--out", str(run), "--steps", "3", "--eval-episodes", "0",
+                "--quiet", "--set", *tiny]) == 0
+    assert cli(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--episodes", "1", "--max-steps", "6",
+                "--quiet", "--json", str(tmp_path / "e.json")]) == 0
+    assert "| robofactory/lift-barrier | point_cloud | 0.0 | 1 |" in capsys.readouterr().out
+
+
+def test_missing_vulkan_is_one_line_naming_the_fix(tmp_path):
+    env = {**os.environ, "VK_ICD_FILENAMES": str(tmp_path / "none.json")}
+    proc = subprocess.run([sys.executable, "-m", "cdp.cli", "collect", "--env", "robofactory/lift-barrier",
+                           "--episodes", "1", "--out", str(tmp_path / "d")], capture_output=True, text=True,
+                          timeout=300, env=env)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("cdp: error:")]
+    assert len(lines) == 1 and "no Vulkan device" in lines[0] and "make vulkan" in lines[0], proc.stderr
+    assert not (tmp_path / "d").exists()
