@@ -131,3 +131,39 @@ def test_missing_vulkan_is_one_line_naming_the_fix(tmp_path):
     lines = [line for line in proc.stderr.splitlines() if line.startswith("cdp: error:")]
     assert len(lines) == 1 and "no Vulkan device" in lines[0] and "make vulkan" in lines[0], proc.stderr
     assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.slow
+def test_cdp_actor_over_maniskill_envs_through_torchrl_ray_collector(small_config, tmp_path):
+    """TorchRL's Ray backend runs CDPActor over the ManiSkill envs unchanged (a local cluster of 2 workers)."""
+    import functools
+
+    ray = pytest.importorskip("ray", reason="Ray is the [ray] extra")
+    from torchrl.collectors.distributed import RayCollector
+
+    from cdp import CausalDiffusionPolicy
+    from cdp.actor import CDPActor
+
+    make = functools.partial(make_env, "robofactory/lift-barrier", obs="state", max_steps=6)
+    probe = make()
+    policy = CausalDiffusionPolicy.from_specs(probe.observation_spec, probe.action_spec, small_config)
+    probe.close()
+    actor = CDPActor(policy)
+    collector = RayCollector(
+        [make, make], actor, frames_per_batch=12, total_frames=24, num_collectors=2, sync=False,
+        collector_kwargs={"auto_register_policy_transforms": True},
+        ray_init_config={"num_cpus": 2, "include_dashboard": False, "_temp_dir": str(tmp_path),
+                         "runtime_env": {"env_vars": {"OMP_NUM_THREADS": "1"}}},
+        remote_configs={"num_cpus": 1, "memory": 2 * 1024**3, "object_store_memory": 256 * 1024**2})
+    try:
+        batches = list(collector)
+    finally:
+        collector.shutdown()
+        ray.shutdown()
+    assert sum(b.numel() for b in batches) >= 24
+    for b in batches:
+        b = b.reshape(-1)
+        steps = b["next", "step_count"].reshape(-1).tolist()
+        assert max(steps) <= 6 and steps.count(1) >= 2  # episodes capped at 6, reset on the worker
+        assert b["action"].shape[-1] == 16 and torch.isfinite(b["action"]).all()
+        assert ("cdp", "action_history") in b.keys(True)  # the actor's state travelled with the frames

@@ -87,6 +87,10 @@ class CDPActor(TensorDictModuleBase):
             every denoising step; both give the same actions.
         cache_dtype: dtype of the stored cache (``torch.bfloat16`` halves
             its memory per collected frame, at the cost of exactness).
+        check_finite: refuse a NaN or infinite observation with an error that
+            names the key and the env, before any state is written (one host
+            sync a step); the actor also never writes a non-finite action into
+            its history or cache. ``False`` skips the observation check.
 
     State keys (per env, all under ``"cdp"``): ``action_history`` [L, A]
     normalised executed actions; ``history_mask`` [L]; ``chunk_obs``
@@ -112,10 +116,12 @@ class CDPActor(TensorDictModuleBase):
         (torch.Size([3]), tensor([1]))
     """
 
-    def __init__(self, policy: CausalDiffusionPolicy, use_cache: bool = True, cache_dtype: torch.dtype | None = None):
+    def __init__(self, policy: CausalDiffusionPolicy, use_cache: bool = True, cache_dtype: torch.dtype | None = None,
+                 check_finite: bool = True):
         super().__init__()
         self.policy = policy
         self.use_cache = use_cache
+        self.check_finite = check_finite
         self.cache_dtype = cache_dtype
         self.config = policy.config
         self.n_tokens = policy.n_tokens
@@ -162,6 +168,8 @@ class CDPActor(TensorDictModuleBase):
         batch = tensordict.batch_size
         flat = tensordict.reshape(-1) if len(batch) != 1 else tensordict
         B = flat.batch_size[0]
+        if self.check_finite:
+            self._check_observations(flat)
         state = self._read_state(flat, B, dev)
         hist, mask, chunk_obs, queue, step = (state[k] for k in ("action_history", "history_mask", "chunk_obs",
                                                                  "action_queue", "step"))
@@ -224,10 +232,27 @@ class CDPActor(TensorDictModuleBase):
             past = rows(kv)[..., min(cfg.n_valid, cfg.history):, :].to(obs_tokens.dtype)
         targets, new_kv = sampler.sample(rows(obs_tokens), rows(hist), rows(mask), rows(chunk_obs), rows(pos),
                                          past_kv=past)
+        bad = ~torch.isfinite(targets).flatten(1).all(1)                      # (B_ar,)
+        if bool(bad.any()):  # one sync per AR step; the error leaves every state untouched (out of place)
+            rows_bad = bad.nonzero().reshape(-1)
+            envs = (rows_bad if idx is None else idx[rows_bad]).tolist()
+            raise FloatingPointError(f"CDPActor: the policy produced non-finite actions for env(s) {envs}; its "
+                                     "weights or normaliser are not finite (a NaN-trained checkpoint?)")
         queue = put(queue, targets[:, : cfg.n_valid])
         if self.use_cache:
             kv = put(kv, new_kv.to(kv.dtype))
         return queue, kv
+
+    def _check_observations(self, flat: TensorDictBase) -> None:
+        keys = [k for k in self.policy.obs_keys if flat.get(k).is_floating_point()]
+        if not keys:
+            return
+        finite = torch.stack([torch.isfinite(flat.get(k)).flatten(1).all(1) for k in keys])  # (keys, B)
+        if bool(finite.all()):
+            return
+        k, env = (~finite).nonzero()[0].tolist()
+        raise FloatingPointError(f"CDPActor: observation {keys[k]!r} of env {env} is not finite (NaN or inf); "
+                                 "nothing was written to the actor's state")
 
     def _read_state(self, flat: TensorDictBase, B: int, dev) -> dict:
         state = {}

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -96,6 +97,57 @@ def _preset(name: str) -> dict:
     return json.loads(json.dumps(PRESETS[name]))
 
 
+def _at_least(flag: str, value, low: int) -> None:
+    if value is not None and value < low:
+        raise CLIError(f"{flag} must be at least {low}, got {value}")
+
+
+def _check_dataset_out(out: Path) -> None:
+    """A dataset folder to write: new or empty, in a writable place (checked before collecting)."""
+    import tempfile
+
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out {out} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        raise CLIError(f"--out {out} exists and is not empty; cdp never writes over a folder's files: "
+                       "choose another --out")
+    parent = out if out.is_dir() else out.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        tempfile.NamedTemporaryFile(dir=parent, prefix=".cdp-probe-").close()
+    except OSError as err:
+        raise CLIError(f"--out {out}: cannot write there ({err.strerror or err})") from None
+
+
+def _check_device(device: str | None) -> None:
+    if device is None:
+        return
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise CLIError(f"--device {device}: not a torch device (try cpu, cuda, cuda:1)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise CLIError(f"--device {device}: this torch build sees no CUDA GPU (torch {torch.__version__})")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise CLIError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) here")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise CLIError(f"--device {device}: MPS is not available here")
+
+
+def _check_logger(kind: str, obs: str) -> None:
+    import importlib.util
+
+    need = {"tensorboard": "tensorboard", "wandb": "wandb"}.get(kind)
+    if need and importlib.util.find_spec(need) is None:
+        raise CLIError(f"--logger {kind} needs the {need} package: pip install 'cdp[{kind}]' (or --logger csv)")
+    # Rollout videos of image runs: TensorBoard writes them through moviepy, W&B through moviepy too.
+    if kind in ("tensorboard", "wandb") and obs == "pixels" and importlib.util.find_spec("moviepy") is None:
+        raise CLIError(f"--logger {kind} with pixels logs rollout videos, which need moviepy: "
+                       "pip install 'cdp[video]' (or --logger csv, which keeps videos as tensors)")
+
+
 def cmd_collect(args):
     from .data import collect_demos, dataset_size_bytes
 
@@ -105,6 +157,11 @@ def cmd_collect(args):
         _lookup(args.env)
     except ValueError as err:
         raise CLIError(str(err)) from None
+    _at_least("--episodes", args.episodes, 1)
+    _at_least("--max-steps", args.max_steps, 1)
+    _at_least("--num-points", args.num_points, 1)
+    _at_least("--image-size", args.image_size, 8)
+    _check_dataset_out(args.out)
     env_kwargs = {k: v for k, v in (("num_points", args.num_points), ("image_size", args.image_size)) if v}
     max_steps = args.max_steps or default_max_steps(args.env)
     ds = collect_demos(args.env, args.obs, episodes=args.episodes, seed=args.seed, max_steps=max_steps,
@@ -115,7 +172,7 @@ def cmd_collect(args):
     return ds
 
 
-def _build_policy(dataset, model_cfg: dict, policy_kind: str, obs_frames_default=2):
+def _build_policy(dataset, model_cfg: dict, policy_kind: str, obs_frames_default=2, seed: int | None = None):
     import torch
     from torchrl.data import Composite, Unbounded
 
@@ -129,13 +186,12 @@ def _build_policy(dataset, model_cfg: dict, policy_kind: str, obs_frames_default
     obs_spec = Composite({k: Unbounded(shape=(config.obs_frames, *s),
                                        dtype=dataset.frames.get(k).dtype if dataset.frames.get(k).dtype == torch.uint8 else torch.float32)
                           for k, s in shapes.items()})
-    return CausalDiffusionPolicy.from_specs(obs_spec, Unbounded(shape=(dataset.action_dim,)), config)
+    return CausalDiffusionPolicy.from_specs(obs_spec, Unbounded(shape=(dataset.action_dim,)), config, seed=seed)
 
 
 def cmd_train(args, extra_eval=None):
     from .data import DemoDataset
-    from .evaluate import evaluate
-    from .train import CHECKPOINT, Trainer, TrainConfig, make_logger
+    from .train import CHECKPOINT, TrainConfig, claim_run_folder, run_lock
 
     preset = _preset(args.preset) if args.preset else {"model": {}, "train": {}}
     dataset = DemoDataset.load(args.data)
@@ -151,10 +207,16 @@ def cmd_train(args, extra_eval=None):
         raise CLIError(str(err)) from None
     model, train = dict(preset["model"]), dict(preset["train"])
     _overrides(args.set, model, train)
-    if args.steps:
+    _at_least("--steps", args.steps, 1)
+    _at_least("--eval-episodes", args.eval_episodes, 0)
+    if args.steps is not None:
         train["steps"] = args.steps
     if args.device:
+        _check_device(args.device)
         train["device"] = args.device
+    tcfg = TrainConfig(**train)
+    config = CDPConfig(**({**model, "history": 0} if args.policy == "dp" else model))
+    _check_logger(args.logger, obs)
     if dataset.meta.get("env") not in (None, env_name):
         raise CLIError(f"dataset {args.data} was made on {dataset.meta['env']}, not {env_name}")
     if dataset.meta.get("obs") not in (None, obs):
@@ -164,12 +226,21 @@ def cmd_train(args, extra_eval=None):
         raise CLIError(f"dataset {args.data} has {dataset.action_dim}-d actions; {env_name} acts in {env_action_dim}")
     out = Path(args.out)
     ckpt = out / CHECKPOINT
-    if ckpt.exists() and not args.resume:
-        raise CLIError(f"{ckpt} exists: pass --resume to continue it, or another --out")
-    if args.resume and not ckpt.exists():
-        raise CLIError(f"--resume: no checkpoint at {ckpt}")
-    policy = _build_policy(dataset, model, args.policy)
-    tcfg = TrainConfig(**train)
+    if int(os.environ.get("RANK", "0")) != 0:  # under torchrun, rank 0 owns the folder
+        return _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt)
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out {out} is a file, not a folder")
+    with run_lock(out):
+        claim_run_folder(out, resume=args.resume, overwrite=args.overwrite)
+        return _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt)
+
+
+def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt):
+    from .evaluate import evaluate
+    from .train import Trainer, make_logger
+
+    # The same seed, the same run: initial weights here, data order, noise and dropout in the Trainer.
+    policy = _build_policy(dataset, config.to_dict(), args.policy, seed=tcfg.seed)
     eval_cfg = preset.get("eval", {})
     eval_episodes = args.eval_episodes if args.eval_episodes is not None else eval_cfg.get("episodes", tcfg.eval_episodes)
     eval_steps = eval_cfg.get("max_steps", dataset.meta.get("max_steps", tcfg.eval_max_steps))
@@ -211,6 +282,9 @@ def cmd_eval(args):
     from .evaluate import evaluate
     from .policy import CausalDiffusionPolicy, read_checkpoint
 
+    _at_least("--episodes", args.episodes, 1)
+    _at_least("--num-envs", args.num_envs, 1)
+    _at_least("--max-steps", args.max_steps, 1)
     ckpt = read_checkpoint(args.checkpoint)
     run = ckpt.get("run", {}) if isinstance(ckpt, dict) else {}
     policy = CausalDiffusionPolicy.load(args.checkpoint)
@@ -248,7 +322,7 @@ def cmd_quickstart(args):
     resume = (run / "checkpoint.pt").exists()
     trainer, metrics = cmd_train(argparse.Namespace(
         preset="quickstart", env=None, obs=None, data=data, out=run, policy=args.policy, set=args.set, steps=args.steps,
-        device=args.device, resume=resume, logger="csv", eval_episodes=preset["eval"]["episodes"], quiet=args.quiet))
+        device=args.device, resume=resume, overwrite=False, logger="csv", eval_episodes=preset["eval"]["episodes"], quiet=args.quiet))
     rate = metrics.get("eval/success_rate")
     if rate is None:  # the run had finished before: evaluate its checkpoint again
         from .evaluate import evaluate
@@ -287,6 +361,7 @@ def _parser():
     t.add_argument("--steps", type=int)
     t.add_argument("--device")
     t.add_argument("--resume", action="store_true")
+    t.add_argument("--overwrite", action="store_true", help="replace the previous run's checkpoint and logs in --out")
     t.add_argument("--logger", default="csv", choices=("csv", "tensorboard", "wandb", "none"))
     t.add_argument("--eval-episodes", type=int)
     t.add_argument("--quiet", action="store_true")
@@ -319,8 +394,12 @@ def main(argv=None) -> int:
 
     try:
         {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "quickstart": cmd_quickstart}[args.command](args)
-    except (CLIError, DatasetError, FileNotFoundError, ValueError, KeyError, RuntimeError) as err:
+    except (CLIError, DatasetError, ValueError, KeyError, RuntimeError, FloatingPointError, OSError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        if isinstance(err, KeyError) and isinstance(message, str) and message.isidentifier():
+            message = f"missing field {message!r}"  # a bare key name says nothing on its own
+        if isinstance(err, OSError) and not isinstance(err, FileNotFoundError) and err.filename:
+            message = f"{err.filename}: {err.strerror or err}"
         print(f"cdp: error: {message}", file=sys.stderr)
         return 2
     return 0

@@ -7,9 +7,41 @@ redundant targets, history noise 1/6) and the official code's model size
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
-__all__ = ["CDPConfig"]
+__all__ = ["CDPConfig", "check_types"]
+
+
+def check_types(config, owner: str) -> None:
+    """Every field of a config dataclass holds its declared type: ints are ints (not 8.5, not
+    True), floats are finite numbers, booleans are booleans (not the string ``'no'``), strings
+    are strings. Raises ``ValueError`` naming the field."""
+    for field in dataclasses.fields(config):
+        value, kind = getattr(config, field.name), str(field.type)
+        bad = None
+        if kind == "int":
+            if isinstance(value, bool) or not isinstance(value, int):
+                bad = "must be an integer"
+        elif kind == "float":
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                bad = "must be a number"
+            elif not math.isfinite(value):
+                bad = "must be finite"
+            else:
+                setattr(config, field.name, float(value))
+        elif kind == "bool":
+            if not isinstance(value, bool):
+                bad = "must be a boolean (True or False)"
+        elif kind == "str":
+            if not isinstance(value, str):
+                bad = "must be a string"
+        elif kind == "tuple":
+            if not isinstance(value, (tuple, list)) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+                bad = "must be a tuple of finite numbers"
+        if bad:
+            raise ValueError(f"{owner}.{field.name}: {bad}, got {value!r}")
 
 _PREDICTION_TYPES = ("sample", "epsilon")
 
@@ -68,8 +100,9 @@ class CDPConfig:
         def fail(name, rule):
             raise ValueError(f"CDPConfig.{name}: {rule}, got {getattr(self, name)!r}")
 
+        check_types(self, "CDPConfig")
         for name in ("n_valid", "chunk", "obs_frames", "d_model", "n_layers", "n_heads",
-                     "mlp_ratio", "num_train_timesteps", "num_inference_steps"):
+                     "mlp_ratio", "num_train_timesteps", "num_inference_steps", "cyclic_period"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 fail(name, "must be a positive integer")

@@ -167,6 +167,9 @@ class DemoDataset:
             raise DatasetError(f"{meta_file}: unreadable ({err})") from None
         if meta.get("format") != FORMAT:
             raise DatasetError(f"{path}: not a cdp dataset (format {meta.get('format')!r}, expected {FORMAT!r})")
+        missing = [k for k in ("frames", "obs_keys", "obs_shapes", "action_dim") if k not in meta]
+        if missing:
+            raise DatasetError(f"{meta_file}: lacks the field(s) {missing}")
         n = int(meta["frames"])
         buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(n))
         try:

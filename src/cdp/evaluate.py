@@ -30,6 +30,9 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     adds Gaussian noise of that scale to the main observation (point cloud,
     image or state), as the paper's robustness study does.
     """
+    for name, value in (("episodes", episodes), ("n_envs", n_envs), ("max_steps", max_steps)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"evaluate: {name} must be a positive integer, got {value!r}")
     from torchrl.collectors import Collector
     from torchrl.envs import ParallelEnv
     from tqdm.auto import tqdm

@@ -6,6 +6,7 @@ import tempfile
 from pathlib import Path
 
 import torch
+from torch import nn
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.data import Composite
@@ -155,7 +156,7 @@ class CausalDiffusionPolicy(TensorDictSequential):
     # -- construction --------------------------------------------------------
     @classmethod
     def from_specs(cls, observation_spec: Composite, action_spec, config: CDPConfig | None = None,
-                   encoder=None, obs_keys=None) -> "CausalDiffusionPolicy":
+                   encoder=None, obs_keys=None, seed: int | None = None) -> "CausalDiffusionPolicy":
         """Build a policy for an env's specs, picking the encoder by the observation shapes.
 
         A point cloud anywhere gives a :class:`PointCloudEncoder`, else an
@@ -163,12 +164,17 @@ class CausalDiffusionPolicy(TensorDictSequential):
         all the keys go to that one encoder, the richest key first. Pass
         ``encoder`` to use your own. The action normaliser starts from the
         action spec's bounds when they are finite (identity otherwise), so a
-        fresh policy can act.
+        fresh policy can act. ``seed`` fixes the initial weights (without
+        touching the global RNG); ``cdp train`` passes its ``seed``.
         """
+        if seed is not None:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                return cls.from_specs(observation_spec, action_spec, config, encoder, obs_keys)
         config = config or CDPConfig()
         if isinstance(action_spec, Composite):
             action_spec = action_spec[ACTION]
-        action_dim = int(action_spec.shape[-1])
+        action_dim = _check_action_spec(action_spec, observation_spec)
         if encoder is not None:
             keys = list(encoder.in_keys) if obs_keys is None else obs_keys
             shapes = observation_shapes(observation_spec, config.obs_frames, keys)
@@ -280,6 +286,9 @@ class CausalDiffusionPolicy(TensorDictSequential):
     def from_payload(cls, payload: dict, config: CDPConfig | None = None, encoder=None, source="checkpoint"):
         if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{source} is not a cdp policy checkpoint (no '{CHECKPOINT_FORMAT}' header)")
+        missing = [k for k in ("config", "obs_shapes", "encoder", "action_dim", "state_dict") if k not in payload]
+        if missing:
+            raise ValueError(f"{source}: the checkpoint lacks the field(s) {missing}")
         saved = CDPConfig.from_dict(payload["config"])
         if config is not None and config != saved:
             diffs = [f"{k}: file {v!r}, given {getattr(config, k)!r}" for k, v in saved.to_dict().items()
@@ -294,11 +303,8 @@ class CausalDiffusionPolicy(TensorDictSequential):
             kwargs["shapes"] = {tuple(k) if isinstance(k, list) else k: tuple(s) for k, s in kwargs["shapes"]}
             encoder = {c.__name__: c for c in ENCODERS.values()}[recipe["class"]](**kwargs)
         policy = cls(encoder, payload["action_dim"], saved, shapes)
-        try:
-            policy.load_state_dict(payload["state_dict"])
-        except RuntimeError as err:
-            first = str(err).strip().splitlines()[0]
-            raise ValueError(f"{source}: the weights do not fit this policy ({first})") from None
+        _check_state_dict(policy, payload["state_dict"], source)
+        policy.load_state_dict(payload["state_dict"])
         return policy
 
     @classmethod
@@ -314,6 +320,42 @@ class CausalDiffusionPolicy(TensorDictSequential):
         return cls.from_payload(payload, config, encoder, source=str(path))
 
 
+def _check_action_spec(spec, observation_spec) -> int:
+    """The action dimension of a continuous vector action spec; a clear error for anything else."""
+    from torchrl.data import Binary, Categorical, MultiCategorical, MultiOneHot, OneHot
+
+    kind = type(spec).__name__
+    if isinstance(spec, (OneHot, Categorical, MultiCategorical, MultiOneHot, Binary)) or not spec.dtype.is_floating_point:
+        raise ValueError(f"action spec: CDP acts in continuous vectors; got a {kind} of dtype {spec.dtype} "
+                         "(discrete actions are not supported)")
+    lead = tuple(getattr(observation_spec, "shape", ()))  # an env's batch dims come first
+    shape = tuple(spec.shape)
+    vec = shape[len(lead):] if shape[:len(lead)] == lead else shape
+    if len(vec) != 1 or vec[0] < 1:
+        raise ValueError(f"action spec: must be a vector of shape (action_dim,) after the batch dims {lead}, "
+                         f"got shape {shape}; flatten a multi-dimensional action first")
+    low = getattr(getattr(spec, "space", None), "low", None)
+    high = getattr(getattr(spec, "space", None), "high", None)
+    if low is not None and high is not None and bool((low > high).any()):
+        bad = (low > high).reshape(-1, vec[0]).any(0).nonzero().reshape(-1).tolist()
+        raise ValueError(f"action spec: low > high in action dim(s) {bad}")
+    return int(vec[0])
+
+
+def _check_state_dict(module: nn.Module, state: dict, source: str) -> None:
+    """A clear error naming the keys and sizes that do not fit, before ``load_state_dict``."""
+    own = module.state_dict()
+    if not isinstance(state, dict):
+        raise ValueError(f"{source}: 'state_dict' is a {type(state).__name__}, not a dict of tensors")
+    problems = [f"missing {k}" for k in own if k not in state]
+    problems += [f"unexpected {k}" for k in state if k not in own]
+    problems += [f"{k}: file {tuple(v.shape)}, policy {tuple(own[k].shape)}" for k, v in state.items()
+                 if k in own and (not torch.is_tensor(v) or v.shape != own[k].shape)]
+    if problems:
+        shown = "; ".join(problems[:4]) + (f"; and {len(problems) - 4} more" if len(problems) > 4 else "")
+        raise ValueError(f"{source}: the weights do not fit this policy ({shown})")
+
+
 def read_checkpoint(path, map_location="cpu") -> dict:
     """``torch.load(weights_only=True)`` with errors that name the file."""
     path = Path(path)
@@ -322,8 +364,16 @@ def read_checkpoint(path, map_location="cpu") -> dict:
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # torch raises many kinds for a bad file
-        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise ValueError(f"{path} is not a readable cdp checkpoint ({reason[:200]})") from None
+        # torch's own message goes on to advise weights_only=False, i.e. running the file's code:
+        # never repeat that. Name the file and the kind of failure only.
+        text = str(err).strip()
+        if "weights_only" in text or "Unpickl" in type(err).__name__ or "pickle" in text.lower():
+            reason = "not a torch file of tensors and plain values; cdp never loads one that could run code"
+        elif "zip" in text.lower() or "central directory" in text.lower() or "EOF" in text:
+            reason = "truncated or not a torch checkpoint"
+        else:
+            reason = text.splitlines()[0][:160] if text else type(err).__name__
+        raise ValueError(f"{path} is not a readable cdp checkpoint ({reason})") from None
 
 
 def atomic_save(obj, path) -> None:

@@ -11,6 +11,8 @@ import copy
 import dataclasses
 import math
 import os
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,10 +23,143 @@ from torch import nn
 from .data import DemoDataset, WindowSampler, fit_normalizer
 from .policy import CausalDiffusionPolicy, atomic_save, read_checkpoint
 
-__all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT"]
+__all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT", "RunFolderError", "claim_run_folder", "run_lock"]
 
 CHECKPOINT = "checkpoint.pt"
 TRAIN_FORMAT = "cdp.TrainCheckpoint"
+LOCK = ".cdp-run.lock"
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be used: not writable, in use, or holding another run's files."""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class run_lock:
+    """Holds ``out/.cdp-run.lock`` while a run writes to ``out``: one run per folder at a time.
+
+    The lock file names its process and host. A lock whose process is gone (a killed run) is
+    taken over, so a crash never leaves a folder stuck; a live one is an error that names it.
+    Re-entrant within one process (the CLI takes it, then ``Trainer.fit`` again).
+    """
+
+    _held: dict = {}
+
+    def __init__(self, out):
+        self.out = Path(out)
+        self.path = self.out / LOCK
+        self.mine = False
+
+    def __enter__(self):
+        key = str(self.path.resolve())
+        if run_lock._held.get(key):
+            run_lock._held[key] += 1
+            return self
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise RunFolderError(f"{self.out}: cannot write there ({err.strerror or err})") from None
+        host, me = os.uname().nodename, f"{os.getpid()} {os.uname().nodename} {time.strftime('%Y-%m-%dT%H:%M:%S')}"
+        for _ in range(3):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                try:
+                    pid, owner, *when = self.path.read_text().split()
+                except (OSError, ValueError):
+                    pid, owner, when = "0", host, []
+                if owner == host and not _alive(int(pid)):
+                    self.path.unlink(missing_ok=True)  # a dead run's lock: take the folder over
+                    continue
+                raise RunFolderError(
+                    f"{self.out} is in use by another run (process {pid} on {owner}, since "
+                    f"{' '.join(when) or '?'}); wait for it, or delete {self.path} if that run is gone") from None
+            except OSError as err:
+                raise RunFolderError(f"{self.out}: cannot write there ({err.strerror})") from None
+            with os.fdopen(fd, "w") as f:
+                f.write(me)
+            break
+        run_lock._held[key] = 1
+        self.mine = True
+        return self
+
+    def __exit__(self, *exc):
+        key = str(self.path.resolve())
+        run_lock._held[key] -= 1
+        if run_lock._held[key] == 0:
+            del run_lock._held[key]
+            self.path.unlink(missing_ok=True)
+        return False
+
+
+# What a cdp run writes into its folder; --overwrite removes these and nothing else.
+_RUN_FILES = (CHECKPOINT, "checkpoint.eval.json")
+
+
+def _run_entries(out: Path) -> tuple[list[Path], list[Path]]:
+    """(cdp's own files in ``out``, everything else), ignoring the lock."""
+    ours, other = [], []
+    for p in out.iterdir():
+        if p.name == LOCK:
+            continue
+        is_log = p.is_dir() and any((p / sub).is_dir() for sub in ("scalars", "videos", "texts"))
+        if p.name in _RUN_FILES or is_log or (p.name.startswith(f".{CHECKPOINT}.") and p.name.endswith(".tmp")):
+            ours.append(p)
+        else:
+            other.append(p)
+    return ours, other
+
+
+def claim_run_folder(out, resume: bool = False, overwrite: bool = False) -> Path:
+    """Check that ``out`` can take this run, before any expensive work; returns it.
+
+    A fresh run needs an empty (or new) folder; ``resume`` needs the checkpoint there;
+    ``overwrite`` deletes a previous run's checkpoint and logs (and only those: a folder with
+    other files is refused). Raises :class:`RunFolderError` with the reason in one line.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out} is a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".cdp-probe-")
+        probe.close()
+    except OSError as err:
+        raise RunFolderError(f"--out {out}: cannot write there ({err.strerror or err})") from None
+    ours, other = _run_entries(out)
+    if resume:
+        if not (out / CHECKPOINT).is_file():
+            raise RunFolderError(f"--resume: no checkpoint at {out / CHECKPOINT}")
+        return out
+    if other:
+        names = ", ".join(sorted(p.name for p in other)[:3])
+        raise RunFolderError(f"--out {out} holds files that are not a cdp run's ({names}); choose another --out")
+    if ours and not overwrite:
+        raise RunFolderError(f"--out {out} holds another run ({', '.join(sorted(p.name for p in ours))}): "
+                             "pass --resume to continue it, --overwrite to replace it, or another --out")
+    for p in ours:
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+    return out
+
+
+def _trim_csv_logs(out: Path, step: int) -> None:
+    """Drop CSV log rows after ``step``: a resumed run logs those steps again, once."""
+    for csv in out.rglob("scalars/*.csv"):
+        lines = csv.read_text().splitlines(keepends=True)
+        kept = [line for line in lines if not line.strip() or int(float(line.split(",", 1)[0])) <= step]
+        if len(kept) != len(lines):
+            tmp = csv.with_name(f".{csv.name}.tmp")
+            tmp.write_text("".join(kept))
+            os.replace(tmp, csv)
 
 
 @dataclass
@@ -58,10 +193,23 @@ class TrainConfig:
     device: str = "cpu"
 
     def __post_init__(self):
+        from .config import check_types
+
+        check_types(self, "TrainConfig")
         for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name}: must be >= 1, got {getattr(self, name)}")
-        self.betas = tuple(self.betas)
+        for name in ("warmup_steps", "eval_every", "eval_episodes", "eval_max_steps", "seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name}: must be >= 0, got {getattr(self, name)}")
+        for name in ("lr", "weight_decay", "encoder_weight_decay", "grad_clip", "ema_power"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name}: must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.ema_max <= 1:
+            raise ValueError(f"TrainConfig.ema_max: must lie in [0, 1], got {self.ema_max}")
+        self.betas = tuple(float(b) for b in self.betas)
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"TrainConfig.betas: must be two numbers in [0, 1), got {self.betas}")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -209,6 +357,8 @@ class Trainer:
         self.noise_gen.set_state(ckpt["rng"]["noise"].to(self.noise_gen.device) if self.device.type == "cuda"
                                  else ckpt["rng"]["noise"].cpu())
         self.step = ckpt["step"]
+        if self.rank == 0:
+            _trim_csv_logs(self.out, self.step)
         return self
 
     # -- the loop ------------------------------------------------------------------
@@ -219,23 +369,41 @@ class Trainer:
             loss = self.loss_module(batch, generator=self.noise_gen)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        value = loss.item()
+        if not math.isfinite(value):
+            # Before the optimiser step: the weights, the EMA and the last checkpoint stay as they were.
+            ckpt = self.out / CHECKPOINT
+            kept = f"the last checkpoint {ckpt} is kept" if ckpt.exists() else "no checkpoint was written"
+            raise FloatingPointError(
+                f"training loss is {value} at step {self.step + 1}; stopped before updating the weights and "
+                f"{kept} (a NaN/inf in the data, or a learning rate too high?)")
         if self.config.grad_clip:
             nn.utils.clip_grad_norm_(self.policy.parameters(), self.config.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
         self.ema.update(self.policy)
         self.step += 1
-        return loss.item()
+        return value
 
     def fit(self, steps: int | None = None) -> dict:
-        """Train up to ``config.steps`` (or ``steps`` more); returns the last metrics."""
-        from tqdm.auto import tqdm
+        """Train up to ``config.steps`` (or ``steps`` more); returns the last metrics.
 
+        Holds the run folder's lock (:class:`run_lock`) while it trains.
+        """
         cfg = self.config
         if self.ema is None:
             fit_normalizer(self.policy, self.dataset)
             self.ema = EMA(self.policy, cfg.ema_power, cfg.ema_max)
         end = cfg.steps if steps is None else min(cfg.steps, self.step + steps)
+        if self.rank != 0:
+            return self._fit(end)
+        with run_lock(self.out):
+            return self._fit(end)
+
+    def _fit(self, end: int) -> dict:
+        from tqdm.auto import tqdm
+
+        cfg = self.config
         metrics = {}
         bar = tqdm(total=end, initial=self.step, desc="train", unit="step", disable=not self.progress)
         t0, window = time.time(), []

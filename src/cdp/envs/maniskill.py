@@ -99,6 +99,11 @@ class ManiSkillEnv(EnvBase):
             kwargs.setdefault("sensor_configs", {"width": size, "height": size})
         if sim_backend == "auto":
             sim_backend = "physx_cpu" if num_envs == 1 else "physx_cuda"
+        if num_envs > 1 and sim_backend == "physx_cpu":
+            raise ValueError(f"num_envs={num_envs} needs sim_backend='physx_cuda' (a GPU); on a CPU run many "
+                             "envs through torchrl's SerialEnv or ParallelEnv of single envs")
+        if sim_backend == "physx_cuda" and not torch.cuda.is_available():
+            raise ValueError("sim_backend='physx_cuda' needs a CUDA GPU, and torch sees none")
         made = gym.make(env_id, obs_mode=mode, control_mode="pd_joint_pos", num_envs=num_envs,
                         sim_backend=sim_backend, render_backend="none" if obs == "state" else "cpu",
                         reward_mode="sparse", **kwargs)
