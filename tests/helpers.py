@@ -36,3 +36,40 @@ def make_pendulum(max_steps=50, frames=2):
 
     return TransformedEnv(GymEnv("Pendulum-v1"),
                           Compose(FrameStack({"observation": (3,)}, frames), StepCounter(max_steps), InitTracker()))
+
+
+def reference_windows(frames, cfg, obs_keys, t):
+    """The training windows at frames ``t``, by the index arithmetic of cdp 0.1's ``WindowSampler``
+    (kept here, unchanged, as the reference the TorchRL sampler must equal element by element)."""
+    obs = {k: frames.get(k) for k in obs_keys}
+    actions = frames.get("action").float()
+    episode = frames.get("episode").reshape(-1)
+    n = episode.shape[0]
+    boundary = torch.ones(n, dtype=torch.bool)
+    boundary[1:] = episode[1:] != episode[:-1]
+    starts = boundary.nonzero().squeeze(-1)
+    ends = torch.cat([starts[1:] - 1, torch.tensor([n - 1])])
+    ep_of_frame = torch.cumsum(boundary.long(), 0) - 1
+    ep_start, ep_end = starts[ep_of_frame], ends[ep_of_frame]
+
+    def frames_at(last, start):
+        T = cfg.obs_frames
+        idx = torch.maximum(last[..., None] - (T - 1) + torch.arange(T), start[..., None])
+        return {k: v[idx] for k, v in obs.items()}
+
+    L, M, c = cfg.history, cfg.horizon, cfg.chunk
+    B = t.shape[0]
+    start, end = ep_start[t], ep_end[t]
+    target_idx = torch.minimum(t[:, None] + torch.arange(M), end[:, None])
+    hist_idx = t[:, None] - L + torch.arange(L)
+    mask = hist_idx >= start[:, None]
+    history = torch.where(mask[..., None], actions[torch.maximum(hist_idx, start[:, None])], 0.0)
+    chunk_first = torch.maximum(t[:, None] - L + c * torch.arange(L // c), start[:, None])
+    td = TensorDict(frames_at(t, start), batch_size=[B])
+    td.set("action", actions[target_idx])
+    td.set("history", TensorDict({
+        "action": history, "mask": mask,
+        "obs": TensorDict(frames_at(chunk_first, start[:, None].expand_as(chunk_first)), batch_size=[B, L // c]),
+    }, batch_size=[B]))
+    td.set("step", t - start)
+    return td

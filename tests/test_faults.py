@@ -27,7 +27,7 @@ CFG = CDPConfig(history=8, n_valid=4, n_redundant=0, chunk=4, d_model=32, n_laye
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     out = tmp_path_factory.mktemp("faults") / "reach"
-    assert cli(["collect", "--env", "metaworld/reach", "--obs", "state", "--episodes", "2", "--max-steps", "40",
+    assert cli(["collect", "--env", "metaworld/reach", "--obs", "state", "--episodes", "2", "--max-steps", "60",
                 "--out", str(out), "--quiet"]) == 0
     return out
 
@@ -89,7 +89,8 @@ def test_a_non_finite_observation_is_refused_before_any_state_is_written(bad):
         actor(td)
     assert ("next", "cdp", "action_history") not in td.keys(True)
     assert "action" not in td.keys()
-    assert (td == before).all() if bad != bad else (td.exclude("observation") == before.exclude("observation")).all()
+    for key in before.keys(True, True):  # the tensordict is as it was, NaN and all
+        torch.testing.assert_close(td[key], before[key], rtol=0, atol=0, equal_nan=True)
     # The same envs with finite observations act, and finite actions.
     td["observation"][1, -1, 2] = 0.0
     assert torch.isfinite(actor(td)["action"]).all()

@@ -167,3 +167,17 @@ def test_cdp_actor_over_maniskill_envs_through_torchrl_ray_collector(small_confi
         assert max(steps) <= 6 and steps.count(1) >= 2  # episodes capped at 6, reset on the worker
         assert b["action"].shape[-1] == 16 and torch.isfinite(b["action"]).all()
         assert ("cdp", "action_history") in b.keys(True)  # the actor's state travelled with the frames
+
+
+def test_batched_farthest_point_sampling_equals_the_one_cloud_version():
+    from cdp.envs.maniskill import batched_farthest_point_sample
+    from cdp.envs.metaworld import farthest_point_sample
+
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(3, 2000, 3, generator=g)
+    valid = torch.rand(3, 2000, generator=g) > 0.6
+    valid[2] = False
+    valid[2, 100:140] = True  # fewer valid points than asked for: padded by repetition
+    out = batched_farthest_point_sample(pts, valid, 64)
+    for b in range(3):
+        assert torch.equal(out[b], farthest_point_sample(pts[b][valid[b]], 64))

@@ -103,14 +103,16 @@ def _at_least(flag: str, value, low: int) -> None:
 
 
 def _check_dataset_out(out: Path) -> None:
-    """A dataset folder to write: new or empty, in a writable place (checked before collecting)."""
+    """A dataset folder to write: new, empty or a cdp dataset to continue, in a writable place
+    (checked before collecting)."""
     import tempfile
+
+    from .data.storage import _check_replaceable
 
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out {out} is a file, not a folder")
-    if out.is_dir() and any(out.iterdir()):
-        raise CLIError(f"--out {out} exists and is not empty; cdp never writes over a folder's files: "
-                       "choose another --out")
+    if out.is_dir():
+        _check_replaceable(out)
     parent = out if out.is_dir() else out.parent
     try:
         parent.mkdir(parents=True, exist_ok=True)

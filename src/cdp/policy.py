@@ -235,8 +235,13 @@ class CausalDiffusionPolicy(TensorDictSequential):
         ``("history", "action")`` ``[L, A]``, ``("history", "mask")`` ``[L]``
         and ``("history", "obs")`` (the observation keys, ``[L/c, T_o, ...]``)
         for the history; ``"step"`` the env step of the first target.
-        Returns a tensordict with ``"loss"``.
+        A ``[B, K]`` sample of :class:`~cdp.data.WindowSampler` (``rb.sample()``) is put in that
+        layout first. Returns a tensordict with ``"loss"``.
         """
+        from .data.windows import assemble_windows, is_window_sample
+
+        if is_window_sample(batch):
+            batch = assemble_windows(batch, self.config, self.obs_keys)
         cfg = self.config
         B = batch.batch_size[0]
         targets = batch.get(ACTION)

@@ -18,9 +18,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 from torch import nn
 
-from .data import DemoDataset, WindowSampler, fit_normalizer
+from .data import DemoDataset, WindowSampler, fit_normalizer, windows_buffer
+from .data.windows import assemble_windows
 from .policy import CausalDiffusionPolicy, atomic_save, read_checkpoint
 
 __all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT", "RunFolderError", "claim_run_folder", "run_lock"]
@@ -153,7 +155,9 @@ def claim_run_folder(out, resume: bool = False, overwrite: bool = False) -> Path
 
 def _trim_csv_logs(out: Path, step: int) -> None:
     """Drop CSV log rows after ``step``: a resumed run logs those steps again, once."""
-    for csv in out.rglob("scalars/*.csv"):
+    for csv in out.rglob("*.csv"):
+        if "scalars" not in csv.relative_to(out).parts:
+            continue
         lines = csv.read_text().splitlines(keepends=True)
         kept = [line for line in lines if not line.strip() or int(float(line.split(",", 1)[0])) <= step]
         if len(kept) != len(lines):
@@ -260,7 +264,9 @@ class Trainer:
     Args:
         policy: the policy to train (its normaliser is fitted to the data
             on a fresh start).
-        dataset: the demonstrations.
+        dataset: the demonstrations: a :class:`~cdp.data.DemoDataset`, or a
+            ``TensorDictReplayBuffer`` whose sampler is a :class:`~cdp.data.WindowSampler`
+            (e.g. filled by a ``Collector``; its storage is read, never loaded whole).
         config: a :class:`TrainConfig`.
         out: the run folder (``checkpoint.pt``, logs).
         eval_fn: ``eval_fn(policy) -> dict`` of metrics, run every
@@ -286,11 +292,9 @@ class Trainer:
         self.eval_fn = eval_fn
         self.run_info = dict(run_info or {})
         self.progress = progress and self.rank == 0
-        if dataset.action_dim != policy.action_dim:
-            raise ValueError(f"the dataset's actions have {dataset.action_dim} dims, the policy acts in {policy.action_dim}")
-        self.windows = WindowSampler(dataset, policy.config, policy.obs_keys, device=self.device)
         torch.manual_seed(config.seed + self.rank)
         self.window_gen = torch.Generator().manual_seed(config.seed * 1000 + self.rank)
+        self.buffer = self._windows(dataset)
         self.noise_gen = torch.Generator(device=self.device).manual_seed(config.seed * 1000 + 500 + self.rank)
         enc_params = list(policy.encoder.parameters())
         enc_ids = {id(p) for p in enc_params}
@@ -317,6 +321,47 @@ class Trainer:
             self.loss_module = torch.compile(self.loss_module)
         self.logger = logger
         self.history: list[float] = []
+
+    def _windows(self, data):
+        """A replay buffer of training windows over ``data`` (a dataset, or a buffer with a WindowSampler)."""
+        from torchrl.data import TensorDictReplayBuffer
+
+        if isinstance(data, DemoDataset):
+            buffer = windows_buffer(data, self.policy.config, self.config.batch_size, generator=self.window_gen)
+        elif isinstance(data, TensorDictReplayBuffer):
+            if not isinstance(data.sampler, WindowSampler):
+                raise ValueError(f"Trainer: the replay buffer samples with {type(data.sampler).__name__}; "
+                                 "give it sampler=cdp.data.WindowSampler(config)")
+            data.sampler.generator = self.window_gen
+            buffer = data
+        else:
+            raise TypeError(f"Trainer: data must be a DemoDataset or a TensorDictReplayBuffer, got {type(data).__name__}")
+        storage = buffer.storage
+        inner = storage._storage if hasattr(storage, "_storage") else storage[:len(storage)]
+        missing = [k for k in ["action", *self.policy.obs_keys] if k not in inner.keys(True, True)]
+        if missing:
+            raise ValueError(f"Trainer: the data has no {missing} (it has {sorted(map(str, inner.keys(True, True)))})")
+        action_dim = inner.get("action").shape[-1]
+        if action_dim != self.policy.action_dim:
+            raise ValueError(f"the data's actions have {action_dim} dims, the policy acts in {self.policy.action_dim}")
+        return buffer
+
+    def sample(self) -> TensorDictBase:
+        """A batch of training windows (gathered from the storage, assembled, on the device).
+
+        The sampler's indices are gathered for the keys the loss reads only (a collector's
+        buffer also holds ``"next"``, rewards, ...), straight from a tensor storage.
+        """
+        storage = self.buffer.storage
+        index, info = self.buffer.sampler.sample(storage, self.config.batch_size)
+        inner = getattr(storage, "_storage", None)
+        if isinstance(inner, TensorDictBase):
+            raw = inner.select("action", *self.policy.obs_keys)[index]
+        else:
+            raw = storage.get(index)
+        for key, value in info.items():
+            raw.set(key, value)
+        return assemble_windows(raw, self.policy.config, self.policy.obs_keys).to(self.device)
 
     # -- checkpoints -----------------------------------------------------------
     def state(self) -> dict:
@@ -364,7 +409,7 @@ class Trainer:
     # -- the loop ------------------------------------------------------------------
     def train_step(self) -> float:
         self.policy.train()
-        batch = self.windows.sample(self.config.batch_size, self.window_gen)
+        batch = self.sample()
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.bf16):
             loss = self.loss_module(batch, generator=self.noise_gen)
         self.optimizer.zero_grad(set_to_none=True)

@@ -35,7 +35,8 @@ from torchrl.envs import EnvBase
 from .metaworld import farthest_point_sample
 from .vulkan import import_sapien
 
-__all__ = ["ManiSkillEnv", "MANISKILL_TASKS", "ROBOFACTORY_TASKS", "make_maniskill_env"]
+__all__ = ["ManiSkillEnv", "MANISKILL_TASKS", "ROBOFACTORY_TASKS", "make_maniskill_env",
+           "batched_farthest_point_sample"]
 
 # Our name -> (ManiSkill id, objects for expert_state, default episode cap)
 MANISKILL_TASKS = {"pick-cube": "PickCube-v1", "stack-cube": "StackCube-v1"}
@@ -58,6 +59,33 @@ def _objects(base) -> list[torch.Tensor]:
     if hasattr(base, "goal_site"):  # PickCube-v1
         return [base.cube.pose.raw_pose, base.goal_site.pose.p]
     raise ValueError(f"no expert_state layout for {type(base).__name__}")
+
+
+def batched_farthest_point_sample(points: torch.Tensor, valid: torch.Tensor, n: int) -> torch.Tensor:
+    """``n`` points of each cloud by farthest-point sampling over its ``valid`` points: (B, n, 3).
+
+    All clouds at once (one loop of ``n`` steps on whatever device the points are on, so a GPU
+    batch of envs stays on the GPU); each starts from its first valid point, as
+    :func:`cdp.envs.metaworld.farthest_point_sample` does for one cloud and with the same result.
+    A cloud with fewer than ``n`` valid points repeats its points; one with none gives zeros.
+    """
+    B, P, _ = points.shape
+    rows = torch.arange(B, device=points.device)
+    dist = torch.where(valid, torch.inf, -torch.inf)                             # (B, P)
+    idx = valid.float().argmax(1)                                                # (B,) first valid
+    chosen = torch.empty(B, n, dtype=torch.long, device=points.device)
+    for i in range(n):
+        chosen[:, i] = idx
+        d = (points - points[rows, idx][:, None]).pow(2).sum(-1)                 # (B, P)
+        dist = torch.where(valid, torch.minimum(dist, d), dist)
+        idx = dist.argmax(1)
+    out = points[rows[:, None], chosen]                                          # (B, n, 3)
+    few = valid.sum(1)
+    if bool((few < n).any()):  # pad as farthest_point_sample does: the points in order, repeated
+        for b in (few < n).nonzero().reshape(-1).tolist():
+            pts = points[b][valid[b]]
+            out[b] = pts[torch.arange(n, device=points.device) % len(pts)] if len(pts) else 0
+    return out
 
 
 class ManiSkillEnv(EnvBase):
@@ -147,12 +175,10 @@ class ManiSkillEnv(EnvBase):
 
     # ---- observations ------------------------------------------------------------------
     def _cloud(self, xyzw: torch.Tensor) -> torch.Tensor:
-        low, high = self.workspace[0], self.workspace[1]
-        clouds = []
-        for pts in xyzw.float().cpu():
-            keep = (pts[:, 3] > 0) & ((pts[:, :3] >= low) & (pts[:, :3] <= high)).all(-1)
-            clouds.append(farthest_point_sample(pts[keep, :3], self.num_points))
-        return torch.stack(clouds)
+        pts = xyzw[..., :3].float()
+        low, high = self.workspace.to(pts.device)
+        keep = (xyzw[..., 3] > 0) & ((pts >= low) & (pts <= high)).all(-1)
+        return batched_farthest_point_sample(pts, keep, self.num_points)
 
     def _observe(self, raw, info=None) -> TensorDict:
         base = self._env

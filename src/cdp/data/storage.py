@@ -1,0 +1,356 @@
+"""Demonstration datasets on disk: plain binary columns and a JSON manifest, verified on load.
+
+A dataset folder holds one raw file per key (``observation.bin``, ``action.bin``, ...) and
+``meta.json``: how the data was made, and per file its dtype, shape and the byte length and
+SHA-256 of every segment appended to it. Nothing in a dataset folder is ever unpickled (TorchRL's
+replay-buffer ``loads`` unpickles a ``prefetch.pkl``, so it is not used), and a load only reads:
+files are mapped copy-on-write, so a tensor written to in memory never reaches the disk.
+
+- **Atomic.** A new dataset is written into a temporary folder beside its destination and
+  renamed into place when complete. Appending episodes writes the new bytes at the end of each
+  file, then replaces ``meta.json`` atomically: that rename is the commit, so a killed append
+  leaves the dataset as it was (its stray tail bytes are cut off by the next write).
+- **Verified.** Every segment's length and checksum is checked on load: a truncated, missing or
+  altered file is an error that names it, never zeros.
+- **Lazy.** Columns are memory-mapped, so a dataset larger than memory trains through
+  :class:`~cdp.data.WindowSampler` reading only the frames its windows need.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+__all__ = ["DemoDataset", "DatasetError", "FORMAT", "META"]
+
+META = "meta.json"
+FORMAT = "cdp.DemoDataset/2"
+_OLD_FORMAT = "cdp.DemoDataset/1"
+_DTYPES = {str(d).removeprefix("torch."): d for d in (torch.float16, torch.bfloat16, torch.float32, torch.float64,
+                                                       torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64,
+                                                       torch.bool)}
+_CHUNK = 1 << 24
+
+
+class DatasetError(ValueError):
+    """A dataset folder that is missing, incomplete, altered or does not fit."""
+
+
+def _key_to_json(key):
+    return list(key) if isinstance(key, tuple) else key
+
+
+def _key_from_json(key):
+    return tuple(key) if isinstance(key, list) else key
+
+
+def _file_name(key) -> str:
+    name = "__".join(key) if isinstance(key, tuple) else key
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name) + ".bin"
+
+
+def _sha256(path: Path, offset: int, length: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        f.seek(offset)
+        left = length
+        while left:
+            block = f.read(min(_CHUNK, left))
+            if not block:
+                break
+            h.update(block)
+            left -= len(block)
+    return h.hexdigest()
+
+
+def _write_bytes(f, tensor: torch.Tensor) -> tuple[int, str]:
+    """Append ``tensor``'s bytes to the open file ``f``; returns (length, sha256)."""
+    flat = tensor.detach().cpu().contiguous().reshape(-1)
+    if flat.dtype == torch.bfloat16:
+        flat = flat.view(torch.int16)
+    h, n = hashlib.sha256(), 0
+    rows = max(1, _CHUNK // max(1, flat.element_size()))
+    for i in range(0, flat.numel(), rows):
+        block = flat[i:i + rows].numpy().tobytes()
+        f.write(block)
+        h.update(block)
+        n += len(block)
+    return n, h.hexdigest()
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_meta(folder: Path, meta: dict) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{META}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(meta, f, indent=2, default=str)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, folder / META)
+        _fsync_dir(folder)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+class DemoDataset:
+    """Demonstration frames, with their metadata; saved atomically, loaded verified and lazily.
+
+    ``frames`` is a flat ``TensorDict [N]`` with the observation keys (one frame each),
+    ``"action"``, ``"episode"`` (an index), ``"step"`` (the step within the episode) and
+    ``"success"``; episodes are contiguous. A loaded dataset's columns are memory-mapped.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> frames = TensorDict(observation=torch.randn(6, 3), action=torch.randn(6, 2),
+        ...                     episode=torch.tensor([0, 0, 0, 1, 1, 1]), step=torch.tensor([0, 1, 2, 0, 1, 2]),
+        ...                     success=torch.ones(6, 1, dtype=torch.bool), batch_size=[6])
+        >>> ds = DemoDataset(frames, {"obs_keys": ["observation"]})
+        >>> ds.n_episodes, len(ds)
+        (2, 6)
+    """
+
+    def __init__(self, frames: TensorDictBase, meta: dict):
+        for key in ("action", "episode", "step"):
+            if key not in frames.keys():
+                raise DatasetError(f"dataset frames need an {key!r} entry (have {list(frames.keys())})")
+        self.frames = frames
+        self.meta = dict(meta)
+
+    def __len__(self) -> int:
+        return self.frames.batch_size[0]
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.frames["episode"].unique().numel())
+
+    @property
+    def obs_keys(self) -> list:
+        return [_key_from_json(k) for k in self.meta.get("obs_keys", [])]
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.frames["action"].shape[-1])
+
+    def storage(self):
+        """The frames as a TorchRL ``TensorStorage`` (no copy), for a replay buffer with
+        :class:`~cdp.data.WindowSampler`."""
+        from torchrl.data import TensorStorage
+
+        return TensorStorage(self.frames)
+
+    # -- writing ---------------------------------------------------------------------------------
+    def _columns(self) -> dict:
+        return {k: self.frames.get(k) for k in self.frames.keys(True, True)}
+
+    def save(self, path) -> Path:
+        """Write ``path/`` atomically: a temporary folder beside it, renamed into place when complete.
+
+        ``path`` must not exist yet, or be an empty folder, or hold a cdp dataset (replaced
+        whole); a folder with other files is refused, so no user file is ever deleted.
+        """
+        path = Path(path)
+        if path.exists():
+            _check_replaceable(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+        try:
+            files = {}
+            for key, value in self._columns().items():
+                name = _file_name(key)
+                if name in {f["file"] for f in files.values()}:
+                    raise DatasetError(f"two keys map to the file name {name!r}")
+                with open(tmp / name, "wb") as f:
+                    length, digest = _write_bytes(f, value)
+                    f.flush()
+                    os.fsync(f.fileno())
+                files[json.dumps(_key_to_json(key))] = {
+                    "key": _key_to_json(key), "file": name, "dtype": str(value.dtype).removeprefix("torch."),
+                    "frame_shape": list(value.shape[1:]), "segments": [{"frames": len(self), "bytes": length,
+                                                                       "sha256": digest}]}
+            derived = {"obs_keys": [_key_to_json(k) for k in self.obs_keys],
+                       "obs_shapes": {str(k): list(self.frames.get(k).shape[1:]) for k in self.obs_keys
+                                      if k in self.frames.keys(True, True)},
+                       "action_dim": self.action_dim}
+            meta = {**derived, **self.meta, "format": FORMAT, "frames": len(self), "episodes": self.n_episodes,
+                    "files": list(files.values())}
+            _write_meta(tmp, meta)
+            if path.exists():
+                old = path.with_name(f".{path.name}.old-{os.getpid()}")
+                os.replace(path, old)
+                os.replace(tmp, path)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(tmp, path)
+            _fsync_dir(path.parent)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        self.meta = meta
+        return path
+
+    @staticmethod
+    def append(path, new: "DemoDataset") -> dict:
+        """Append ``new``'s episodes to the dataset at ``path`` (same keys, dtypes and frame shapes).
+
+        The new bytes go at the end of each file, then ``meta.json`` is replaced atomically; until
+        that rename the dataset on disk is what it was. Returns the new metadata. Episode indices
+        of ``new`` are shifted past the existing ones.
+        """
+        path = Path(path)
+        meta = _read_meta(path)
+        _cut_uncommitted(path, meta)
+        files = {json.dumps(f["key"]): f for f in meta["files"]}
+        columns = new._columns()
+        shift = int(meta.get("episodes", 0))
+        if "episode" in new.frames.keys():
+            ep = new.frames.get("episode")
+            _, dense = torch.unique(ep, return_inverse=True)
+            columns["episode"] = (dense + shift).to(ep.dtype)
+        keys = {json.dumps(_key_to_json(k)) for k in columns}
+        if keys != set(files):
+            raise DatasetError(f"{path}: the new episodes have keys {sorted(keys)}, the dataset {sorted(files)}")
+        for key, value in columns.items():
+            f = files[json.dumps(_key_to_json(key))]
+            if str(value.dtype).removeprefix("torch.") != f["dtype"] or list(value.shape[1:]) != f["frame_shape"]:
+                raise DatasetError(f"{path}: {f['key']!r} is {value.dtype} {list(value.shape[1:])} in the new "
+                                   f"episodes, {f['dtype']} {f['frame_shape']} in the dataset")
+        for key, value in columns.items():
+            f = files[json.dumps(_key_to_json(key))]
+            with open(path / f["file"], "ab") as out:
+                length, digest = _write_bytes(out, value)
+                out.flush()
+                os.fsync(out.fileno())
+            f["segments"].append({"frames": len(new), "bytes": length, "sha256": digest})
+        meta = {**meta, "frames": meta["frames"] + len(new), "episodes": shift + new.n_episodes,
+                "files": list(files.values())}
+        for field in ("attempts",):
+            if field in new.meta:
+                meta[field] = meta.get(field, 0) + new.meta[field]
+        _write_meta(path, meta)
+        return meta
+
+    # -- reading ---------------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path, verify: bool = True) -> "DemoDataset":
+        """Load a dataset folder (memory-mapped, copy-on-write); ``verify`` checks every checksum."""
+        path = Path(path)
+        meta = _read_meta(path)
+        n = int(meta["frames"])
+        columns = {}
+        for f in meta["files"]:
+            file = path / f["file"]
+            if Path(f["file"]).name != f["file"]:
+                raise DatasetError(f"{path / META}: file name {f['file']!r} points outside the dataset")
+            if not file.is_file():
+                raise DatasetError(f"{file}: missing from the dataset")
+            need = sum(s["bytes"] for s in f["segments"])
+            if sum(s["frames"] for s in f["segments"]) != n:
+                raise DatasetError(f"{path / META}: {f['file']} segments do not add up to {n} frames")
+            size = file.stat().st_size
+            if size < need:
+                raise DatasetError(f"{file}: truncated ({size} bytes, {need} expected)")
+            if f["dtype"] not in _DTYPES:
+                raise DatasetError(f"{path / META}: {f['file']} has an unknown dtype {f['dtype']!r}")
+            dtype = _DTYPES[f["dtype"]]
+            shape = (n, *f["frame_shape"])
+            numel = 1
+            for d in shape:
+                numel *= int(d)
+            if numel * torch.empty((), dtype=dtype).element_size() != need:
+                raise DatasetError(f"{path / META}: {f['file']} holds {need} bytes, not {shape} of {dtype}")
+            if verify:
+                offset = 0
+                for s in f["segments"]:
+                    if _sha256(file, offset, s["bytes"]) != s["sha256"]:
+                        raise DatasetError(f"{file}: altered (checksum mismatch in bytes {offset}-"
+                                           f"{offset + s['bytes']})")
+                    offset += s["bytes"]
+            store = torch.int16 if dtype == torch.bfloat16 else dtype
+            # shared=False maps the file privately: reads come from disk, writes stay in memory.
+            t = torch.from_file(str(file), shared=False, size=numel, dtype=store) if numel else torch.empty(0, dtype=store)
+            t = t.view(torch.bfloat16) if dtype == torch.bfloat16 else t
+            columns[_key_from_json(f["key"])] = t.reshape(shape)
+        frames = TensorDict({}, batch_size=[n])
+        for key, value in columns.items():
+            frames.set(key, value)
+        return cls(frames, meta)
+
+
+def _read_meta(path: Path) -> dict:
+    if not path.is_dir():
+        raise DatasetError(f"{path}: no such dataset folder (make one with `cdp collect --out {path}`)")
+    meta_file = path / META
+    if not meta_file.is_file():
+        raise DatasetError(f"{path}: not a complete dataset (no {META}; an interrupted write?)")
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{meta_file}: unreadable ({err})") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{meta_file}: not a cdp dataset manifest")
+    if meta.get("format") == _OLD_FORMAT:
+        raise DatasetError(f"{path}: written by an older cdp in TorchRL's replay-buffer format, which loads by "
+                           "unpickling; cdp no longer reads it: collect the demonstrations again")
+    if meta.get("format") != FORMAT:
+        raise DatasetError(f"{path}: not a cdp dataset (format {meta.get('format')!r}, expected {FORMAT!r})")
+    missing = [k for k in ("frames", "files", "obs_keys", "obs_shapes", "action_dim") if k not in meta]
+    if missing:
+        raise DatasetError(f"{meta_file}: lacks the field(s) {missing}")
+    return meta
+
+
+def _cut_uncommitted(path: Path, meta: dict) -> None:
+    """Cut the tail bytes a killed append left past ``meta.json``'s segments; drop stray temp files."""
+    for f in meta["files"]:
+        file = path / f["file"]
+        need = sum(s["bytes"] for s in f["segments"])
+        if file.is_file() and file.stat().st_size > need:
+            os.truncate(file, need)
+    for stray in path.glob(f".{META}.*.tmp"):
+        stray.unlink(missing_ok=True)
+
+
+def _check_replaceable(path: Path) -> None:
+    if not path.is_dir():
+        raise DatasetError(f"{path} is a file, not a dataset folder")
+    entries = [p for p in path.iterdir()]
+    if not entries:
+        return
+    try:
+        _read_meta(path)
+    except DatasetError:
+        raise DatasetError(f"{path} holds files that are not a cdp dataset ({', '.join(sorted(p.name for p in entries)[:3])}"
+                           "); cdp never writes over them") from None
+
+
+def dataset_size_bytes(path) -> int:
+    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+
+
+def describe(meta: dict) -> str:
+    return f"{meta.get('episodes')} episodes, {meta.get('frames')} frames of {meta.get('env')} ({meta.get('obs')})"
+
+
+def now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S")
