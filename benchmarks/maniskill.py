@@ -22,7 +22,7 @@ from cdp.envs import default_max_steps, make_env, make_expert
 TASKS = ["robofactory/lift-barrier", "robofactory/place-food", "maniskill/pick-cube", "maniskill/stack-cube"]
 
 
-def expert_rates(seeds: int) -> str:
+def expert_rates(seeds: int, suffix: str = "") -> str:
     lines = ["# ManiSkill3 experts: success over held-out seeds\n", header(),
              f"- seeds 1000..{1000 + seeds - 1}, state observations, episode cap = the env's default "
              "(`cdp.envs.default_max_steps`); success = the task's flag at any step\n",
@@ -46,7 +46,7 @@ def expert_rates(seeds: int) -> str:
         mean_first = sum(firsts) / len(firsts) if firsts else float("nan")
         lines.append(f"| {name} | {type(expert).__name__} | {wins}/{seeds} | {wins / seeds:.0%} | {mean_first:.0f} | "
                      f"{expert.failures} | {dt:.2f} |")
-    return write("maniskill_experts", "\n".join(lines) + "\n")
+    return write("maniskill_experts" + suffix, "\n".join(lines) + "\n")
 
 
 def steps_per_s(make, steps: int) -> float:
@@ -82,9 +82,10 @@ def speed(quick: bool) -> str:
     if not torch.cuda.is_available():
         lines.append("\nNo GPU here, so ManiSkill's own batch (`num_envs=N, sim_backend=\"physx_cuda\"`) "
                      "was not measured: see the README's ManiSkill section for what it changes.")
-    lines.append(save_bars("maniskill_speed", [f"{o}: {r}" for o, r, _ in rows], [v for *_, v in rows],
+    name = "maniskill_speed_quick" if quick else "maniskill_speed"
+    lines.append(save_bars(name, [f"{o}: {r}" for o, r, _ in rows], [v for *_, v in rows],
                            "env steps/s", horizontal=True))
-    return write("maniskill_speed", "\n".join(lines) + "\n")
+    return write(name, "\n".join(lines) + "\n")
 
 
 def main():
@@ -95,7 +96,7 @@ def main():
     p.add_argument("--skip-speed", action="store_true")
     args = p.parse_args()
     if not args.skip_experts:
-        expert_rates(3 if args.quick else args.seeds)
+        expert_rates(3 if args.quick else args.seeds, "_quick" if args.quick else "")
     if not args.skip_speed:
         speed(args.quick)
 

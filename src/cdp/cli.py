@@ -1,4 +1,4 @@
-"""The ``cdp`` command: ``collect``, ``train``, ``eval`` and ``quickstart``.
+"""The ``cdp`` command: ``collect``, ``import``, ``train``, ``eval`` and ``quickstart``.
 
 Errors a user can cause (a missing dataset, an unknown env or preset, a
 corrupt checkpoint, a dataset that does not fit the env) print one line,
@@ -171,6 +171,27 @@ def cmd_collect(args):
     rate = ds.meta["expert_success_rate"]
     print(f"kept {ds.n_episodes} episodes ({len(ds)} frames); expert success {rate:.0%} over "
           f"{ds.meta['attempts']} attempts; {dataset_size_bytes(args.out) / 1e6:.1f} MB on disk at {args.out}")
+    return ds
+
+
+def cmd_import(args):
+    from .data import dataset_size_bytes
+    from .data.external import from_minari
+
+    if args.env is not None:
+        from .envs import _lookup
+
+        try:
+            _lookup(args.env)
+        except ValueError as err:
+            raise CLIError(str(err)) from None
+    if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
+        raise CLIError(f"--out {args.out} exists and is not empty; cdp never writes over a folder's files")
+    _check_dataset_out(args.out)
+    ds = from_minari(args.minari, env=args.env, obs=args.obs, local=args.local)
+    ds.save(args.out)
+    print(f"imported {ds.n_episodes} episodes ({len(ds)} frames) of Minari's {args.minari}; "
+          f"{dataset_size_bytes(args.out) / 1e6:.1f} MB on disk at {args.out}")
     return ds
 
 
@@ -380,6 +401,13 @@ def _parser():
     e.add_argument("--json")
     e.add_argument("--quiet", action="store_true")
 
+    i = sub.add_parser("import", help="external demonstrations (a Minari dataset) to a dataset folder")
+    i.add_argument("--minari", required=True, metavar="DATASET_ID", help="e.g. D4RL/hammer/expert-v2")
+    i.add_argument("--env", help="the cdp env the demonstrations are for (e.g. adroit/hammer)")
+    i.add_argument("--obs", default="state", choices=_OBS)
+    i.add_argument("--local", action="store_true", help="read the local Minari cache ($MINARI_DATASETS_PATH)")
+    i.add_argument("--out", required=True, type=Path)
+
     q = sub.add_parser("quickstart", help="demos -> train -> eval on MetaWorld reach, in minutes on a CPU")
     q.add_argument("--out", default="outputs/quickstart", type=Path)
     q.add_argument("--policy", default="cdp", choices=("cdp", "dp"))
@@ -395,7 +423,8 @@ def main(argv=None) -> int:
     from .data import DatasetError
 
     try:
-        {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "quickstart": cmd_quickstart}[args.command](args)
+        {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "import": cmd_import,
+         "quickstart": cmd_quickstart}[args.command](args)
     except (CLIError, DatasetError, ValueError, KeyError, RuntimeError, FloatingPointError, OSError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         if isinstance(err, KeyError) and isinstance(message, str) and message.isidentifier():
