@@ -134,9 +134,11 @@ def test_missing_vulkan_is_one_line_naming_the_fix(tmp_path):
 
 
 @pytest.mark.slow
-def test_cdp_actor_over_maniskill_envs_through_torchrl_ray_collector(small_config, tmp_path):
+def test_cdp_actor_over_maniskill_envs_through_torchrl_ray_collector(small_config):
     """TorchRL's Ray backend runs CDPActor over the ManiSkill envs unchanged (a local cluster of 2 workers)."""
     import functools
+    import shutil
+    import tempfile
 
     ray = pytest.importorskip("ray", reason="Ray is the [ray] extra")
     from torchrl.collectors.distributed import RayCollector
@@ -149,17 +151,20 @@ def test_cdp_actor_over_maniskill_envs_through_torchrl_ray_collector(small_confi
     policy = CausalDiffusionPolicy.from_specs(probe.observation_spec, probe.action_spec, small_config)
     probe.close()
     actor = CDPActor(policy)
+    temp = tempfile.mkdtemp(prefix="cdp-ray-", dir="/tmp")
     collector = RayCollector(
         [make, make], actor, frames_per_batch=12, total_frames=24, num_collectors=2, sync=False,
         collector_kwargs={"auto_register_policy_transforms": True},
-        ray_init_config={"num_cpus": 2, "include_dashboard": False, "_temp_dir": str(tmp_path),
+        # Ray's socket paths must stay under 107 bytes: a short temporary folder, not pytest's.
+        ray_init_config={"num_cpus": 2, "include_dashboard": False, "_temp_dir": temp,
                          "runtime_env": {"env_vars": {"OMP_NUM_THREADS": "1"}}},
         remote_configs={"num_cpus": 1, "memory": 2 * 1024**3, "object_store_memory": 256 * 1024**2})
     try:
-        batches = list(collector)
+        batches = [b for b in collector.iterator()]  # not list(): RayCollector has no __len__ in torchrl 0.14
     finally:
         collector.shutdown()
         ray.shutdown()
+        shutil.rmtree(temp, ignore_errors=True)
     assert sum(b.numel() for b in batches) >= 24
     for b in batches:
         b = b.reshape(-1)

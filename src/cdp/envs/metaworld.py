@@ -20,9 +20,27 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-__all__ = ["METAWORLD_TASKS", "MetaWorldObservations", "WORKSPACE", "unproject_depth", "farthest_point_sample"]
+__all__ = ["METAWORLD_TASKS", "PAPER_TASKS", "reliable_tasks", "MetaWorldObservations", "WORKSPACE", "unproject_depth", "farthest_point_sample"]
 
-METAWORLD_TASKS = ("bin-picking", "box-close", "disassemble", "reach")
+# The paper's four MetaWorld tasks; the registry lists every task whose expert is reliable
+# (``metaworld_experts.json``, measured by ``benchmarks/metaworld_experts.py``).
+PAPER_TASKS = ("bin-picking", "box-close", "disassemble", "reach")
+
+
+def reliable_tasks() -> tuple:
+    """The MetaWorld tasks whose scripted expert succeeded in >= 90 % of held-out seeds."""
+    import json
+    from pathlib import Path
+
+    table = Path(__file__).with_name("metaworld_experts.json")
+    if not table.is_file():
+        return PAPER_TASKS
+    data = json.loads(table.read_text())
+    ok = [r["task"] for r in data["tasks"] if r["successes"] >= data["reliable"] * r["seeds"]]
+    return tuple(sorted(set(ok) | set(PAPER_TASKS)))
+
+
+METAWORLD_TASKS = reliable_tasks()
 # The workspace a cloud is cropped to (world frame, metres): above the table
 # top (z = 0), around the reachable area in front of the robot.
 WORKSPACE = {
@@ -167,8 +185,11 @@ def make_metaworld_gym(task: str, obs: str = "state", seed: int = 0, terminate_o
                        **kwargs) -> gym.Env:
     import metaworld  # noqa: F401  (registers the Meta-World/* ids)
 
-    if task not in METAWORLD_TASKS:
-        raise ValueError(f"unknown MetaWorld task {task!r}; known: {', '.join(METAWORLD_TASKS)}")
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    if f"{task}-v3" not in ALL_V3_ENVIRONMENTS:
+        raise ValueError(f"unknown MetaWorld task {task!r}; known: "
+                         f"{', '.join(sorted(n.removesuffix('-v3') for n in ALL_V3_ENVIRONMENTS))}")
     import warnings
 
     with warnings.catch_warnings():
