@@ -6,14 +6,14 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from cdp.envs import GaussianNoise, LowerResolution, SubsamplePoints, list_envs, make_env, make_expert
-from cdp.envs.metaworld import METAWORLD_TASKS, WORKSPACE, farthest_point_sample
+from cdp.envs.metaworld import METAWORLD_TASKS, PAPER_TASKS, WORKSPACE, farthest_point_sample
 
-TASKS = [f"metaworld/{t}" for t in METAWORLD_TASKS]
+TASKS = [f"metaworld/{t}" for t in PAPER_TASKS]  # every observation type; the rest below, in state
 
 
 def test_registry_lists_the_paper_tasks():
     assert set(TASKS) <= set(list_envs())
-    with pytest.raises(ValueError, match="unknown env 'metaworld/fly'; known envs: metaworld/bin-picking"):
+    with pytest.raises(ValueError, match="unknown env 'metaworld/fly'; metaworld tasks: assembly, basketball, bin-picking"):
         make_env("metaworld/fly")
 
 
@@ -117,3 +117,53 @@ def test_degradation_in_env_changes_only_that_key():
     assert 0.07 < d < 0.13
     env.close()
     clean.close()
+
+
+def test_a_simulator_added_in_one_file_runs_collect_train_eval(tmp_path):
+    """The DexArt adapter contract, with a fake DexArt: registered through $CDP_ENV_PLUGINS, it needs
+    nothing else to go through the whole CLI."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**os.environ, "CDP_ENV_PLUGINS": "fake_dexart",
+           "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
+
+    def cdp(*args):
+        proc = subprocess.run([sys.executable, "-m", "cdp.cli", *args], capture_output=True, text=True, env=env,
+                              timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return proc.stdout
+
+    out = cdp("collect", "--env", "dexart/laptop", "--obs", "point_cloud", "--episodes", "2", "--out",
+              str(tmp_path / "d"), "--quiet")
+    assert "expert success 100%" in out
+    cdp("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--steps", "2", "--eval-episodes", "0",
+        "--quiet", "--set", "d_model=32", "n_layers=1", "history=8", "n_valid=4", "n_redundant=0", "chunk=4",
+        "cyclic_period=16", "batch_size=8", "warmup_steps=1")
+    shown = cdp("eval", "--checkpoint", str(tmp_path / "r" / "checkpoint.pt"), "--episodes", "1", "--quiet")
+    assert "| dexart/laptop | point_cloud | 0.0 | 1 |" in shown
+    # Without the plugin the env is unknown, and the message lists what is known.
+    env.pop("CDP_ENV_PLUGINS")
+    proc = subprocess.run([sys.executable, "-m", "cdp.cli", "collect", "--env", "dexart/laptop", "--out",
+                           str(tmp_path / "x")], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 2 and "unknown env 'dexart/laptop'" in proc.stderr
+
+
+def test_every_reliable_metaworld_task_is_registered_and_steps():
+    import json
+    from pathlib import Path
+
+    import cdp.envs.metaworld as mw
+
+    table = json.loads((Path(mw.__file__).with_name("metaworld_experts.json")).read_text())
+    reliable = {r["task"] for r in table["tasks"] if r["successes"] >= table["reliable"] * r["seeds"]}
+    assert len(table["tasks"]) == 50 and reliable <= set(METAWORLD_TASKS)
+    unreliable = {r["task"] for r in table["tasks"]} - reliable - set(PAPER_TASKS)
+    assert not unreliable & set(METAWORLD_TASKS), "a task whose expert is unreliable is not listed"
+    for task in sorted(set(METAWORLD_TASKS) - set(PAPER_TASKS)):
+        env = make_env(f"metaworld/{task}", obs="state", max_steps=2)
+        td = env.rollout(2, make_expert(f"metaworld/{task}"))
+        assert td["observation"].shape == (2, 2, 39) and td["action"].shape == (2, 4), task
+        env.close()

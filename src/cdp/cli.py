@@ -18,24 +18,20 @@ from .config import CDPConfig
 
 __all__ = ["main", "PRESETS"]
 
-_TASKS = ("bin-picking", "box-close", "disassemble", "reach")
 _OBS = ("state", "pixels", "point_cloud")
 
 
 def _paper_presets() -> dict:
+    """Presets by benchmark suite and observation type (never by task): the env comes from the
+    dataset or ``--env``, so one preset serves every task of its suite."""
     presets = {}
-    for task in _TASKS:
-        for obs in _OBS:
-            # The paper's simulation table and the official code's model size; 3000 epochs of
-            # 10 demos x 200 steps at batch 64 is about 94k steps.
-            presets[f"{task}-{obs}"] = {"env": f"metaworld/{task}", "obs": obs,
-                                        "model": {}, "train": {"steps": 94_000}}
-    # RoboFactory (the paper's appendix): images 64 x 64, clouds of 128 points, history noise 1/2,
-    # 300 epochs. The single-arm ManiSkill stand-ins use the same settings.
-    for env in ("robofactory/lift-barrier", "robofactory/place-food", "maniskill/pick-cube", "maniskill/stack-cube"):
-        for obs in _OBS:
-            presets[f"{env.split('/')[1]}-{obs}"] = {"env": env, "obs": obs, "model": {"history_noise": 0.5},
-                                                    "train": {"steps": 20_000}}
+    for obs in _OBS:
+        # The paper's simulation table (Adroit, DexArt, MetaWorld) and the official code's model size;
+        # 3000 epochs of 10 demos x 200 steps at batch 64 is about 94k steps.
+        presets[f"sim-{obs}"] = {"obs": obs, "model": {}, "train": {"steps": 94_000}}
+        # RoboFactory (the paper's appendix): images 64 x 64, clouds of 128 points, history noise 1/2,
+        # 300 epochs; also the single-arm ManiSkill stand-ins.
+        presets[f"robofactory-{obs}"] = {"obs": obs, "model": {"history_noise": 0.5}, "train": {"steps": 20_000}}
     presets["quickstart"] = {
         "env": "metaworld/reach", "obs": "state",
         "model": {"history": 8, "n_valid": 8, "n_redundant": 4, "chunk": 4, "d_model": 128, "n_layers": 4,

@@ -46,8 +46,11 @@ def list_envs() -> list[str]:
 
 def _lookup(name: str):
     prefix, _, task = name.partition("/")
-    if prefix not in _REGISTRY or task not in _REGISTRY[prefix][1]:
-        raise ValueError(f"unknown env {name!r}; known envs: {', '.join(list_envs())}")
+    if prefix not in _REGISTRY:
+        raise ValueError(f"unknown env {name!r}; simulators: {', '.join(_REGISTRY)} "
+                         "(an env is '<simulator>/<task>'; cdp.envs.list_envs() lists them all)")
+    if task not in _REGISTRY[prefix][1]:
+        raise ValueError(f"unknown env {name!r}; {prefix} tasks: {', '.join(_REGISTRY[prefix][1])}")
     return prefix, task
 
 
@@ -136,6 +139,14 @@ def _register_builtin():
 
         return make_robofactory_expert(task)
 
+    def adroit(task, **kw):
+        from .adroit import make_adroit_gym
+
+        return make_adroit_gym(task, **kw)
+
+    # No expert: Adroit's demonstrations are D4RL's, through `cdp import --minari`.
+    register_env("adroit", adroit, ("hammer", "pen"), None, max_steps={"hammer": 200, "pen": 100})
+
     # Caps leave the experts (first success at ~90, ~125, ~95 and ~210 steps) room to finish.
     register_env("maniskill", maniskill, ("pick-cube", "stack-cube"), maniskill_expert,
                  max_steps={"pick-cube": 120, "stack-cube": 160})
@@ -143,4 +154,26 @@ def _register_builtin():
                  max_steps={"lift-barrier": 130, "place-food": 250})
 
 
+def _load_plugins():
+    """Simulators from other packages: entry points of group ``cdp.envs`` (a callable that calls
+    :func:`register_env`, or a module that does on import), and the modules named in
+    ``$CDP_ENV_PLUGINS`` (comma-separated), so one file adds a benchmark to the library and its CLI."""
+    import importlib
+    import os
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group="cdp.envs"):
+        target = ep.load()
+        if callable(target):
+            target()
+    for name in filter(None, (n.strip() for n in os.environ.get("CDP_ENV_PLUGINS", "").split(","))):
+        try:
+            module = importlib.import_module(name)
+        except ImportError as err:
+            raise ImportError(f"CDP_ENV_PLUGINS: cannot import {name!r} ({err})") from None
+        if callable(getattr(module, "register", None)):
+            module.register()
+
+
 _register_builtin()
+_load_plugins()

@@ -1,0 +1,134 @@
+"""Adroit hammer and pen (gymnasium-robotics 1.4.2) with state, image or point-cloud observations.
+
+Keys, as the MetaWorld envs give them:
+
+- ``"observation"``: the suite's state vector (46-d hammer, 45-d pen), ``obs="state"``;
+- ``"agent_pos"``: the hand's actuated joint positions (26 hammer, 24 pen), beside
+  ``"pixels"`` (``uint8 [3, H, W]``, 84 x 84 by default) or ``"point_cloud"``;
+- ``"point_cloud"``: 3D Diffusion Policy's Adroit setting: depth from one camera
+  (``vil_camera``), unprojected to the world, cut to the workspace box, farthest-point sampled
+  (512 points by default);
+- ``"success"``: the suite's own success flag.
+
+No scripted expert exists for these tasks: demonstrations are D4RL's expert datasets through
+Minari (``cdp import --minari D4RL/hammer/expert-v2 --env adroit/hammer``), which needs a network.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from .metaworld import farthest_point_sample, unproject_depth
+
+__all__ = ["ADROIT_TASKS", "AdroitObservations", "make_adroit_gym"]
+
+ADROIT_TASKS = {"hammer": "AdroitHandHammer-v1", "pen": "AdroitHandPen-v1"}
+# World-frame box (metres) that holds the hand, the tools and their targets, above the table.
+WORKSPACE = ((-0.4, -0.55, 0.01), (0.4, 0.3, 0.6))
+
+
+class AdroitObservations(gym.Wrapper):
+    """Turns an Adroit env's observation into the dict of keys above (rendering headless)."""
+
+    def __init__(self, env, obs: str = "state", image_size: int = 84, num_points: int = 512,
+                 camera: str = "vil_camera", depth_size: int = 128, workspace=None):
+        super().__init__(env)
+        if obs not in ("state", "pixels", "point_cloud"):
+            raise ValueError(f"obs must be 'state', 'pixels' or 'point_cloud', got {obs!r}")
+        self.obs_type, self.image_size, self.num_points = obs, image_size, num_points
+        self.camera, self.depth_size = camera, depth_size
+        self.workspace = np.asarray(workspace or WORKSPACE, dtype=np.float64)
+        self._renderers = {}
+        base = env.unwrapped
+        self.n_hand = int(base.model.nu)
+        box = gym.spaces.Box
+        spaces = {"success": box(0, 1, (1,), np.bool_)}
+        if obs == "state":
+            spaces["observation"] = box(-np.inf, np.inf, env.observation_space.shape, np.float32)
+        else:
+            spaces["agent_pos"] = box(-np.inf, np.inf, (self.n_hand,), np.float32)
+        if obs == "pixels":
+            spaces["pixels"] = box(0, 255, (3, image_size, image_size), np.uint8)
+        if obs == "point_cloud":
+            spaces["point_cloud"] = box(-np.inf, np.inf, (num_points, 3), np.float32)
+        self.observation_space = gym.spaces.Dict(spaces)
+
+    def _render(self, depth: bool):
+        import mujoco
+
+        base = self.env.unwrapped
+        size = self.depth_size if depth else self.image_size
+        if depth not in self._renderers:
+            self._renderers[depth] = mujoco.Renderer(base.model, size, size)
+            if depth:
+                self._renderers[depth].enable_depth_rendering()
+        r = self._renderers[depth]
+        r.update_scene(base.data, camera=self.camera)
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        return r.render()
+
+    def point_cloud(self) -> np.ndarray:
+        base = self.env.unwrapped
+        cam = base.model.camera(self.camera).id
+        pts = unproject_depth(self._render(depth=True), base.model.cam_fovy[cam], base.data.cam_xpos[cam],
+                              base.data.cam_xmat[cam])
+        low, high = self.workspace
+        pts = pts[np.all((pts >= low) & (pts <= high), axis=1)]
+        return farthest_point_sample(torch.from_numpy(pts).float(), self.num_points).numpy()
+
+    def _observe(self, state, info):
+        out = {"success": np.array([bool(info.get("success", False))], dtype=np.bool_)}
+        if self.obs_type == "state":
+            out["observation"] = np.asarray(state, dtype=np.float32)
+        else:
+            out["agent_pos"] = self.env.unwrapped.data.qpos[:self.n_hand].astype(np.float32)
+        if self.obs_type == "pixels":
+            out["pixels"] = np.ascontiguousarray(self._render(depth=False).transpose(2, 0, 1))
+        elif self.obs_type == "point_cloud":
+            out["point_cloud"] = self.point_cloud()
+        return out
+
+    def reset(self, **kwargs):
+        state, info = self.env.reset(**kwargs)
+        return self._observe(state, {}), info
+
+    def step(self, action):
+        state, reward, terminated, truncated, info = self.env.step(action)
+        return self._observe(state, info), reward, terminated, truncated, info
+
+    def close(self):
+        for r in self._renderers.values():
+            r.close()
+        self._renderers = {}
+        return super().close()
+
+
+def make_adroit_gym(task: str, obs: str = "state", seed: int = 0, terminate_on_success: bool = False,
+                    **kwargs) -> gym.Env:
+    import warnings
+
+    if task not in ADROIT_TASKS:
+        raise ValueError(f"unknown Adroit task {task!r}; known: {', '.join(ADROIT_TASKS)}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+        env = gym.make(ADROIT_TASKS[task], max_episode_steps=None, disable_env_checker=True)
+    env = AdroitObservations(env, obs=obs, **kwargs)
+    if terminate_on_success:
+        env = _TerminateOnSuccess(env)
+    env.reset(seed=seed)
+    return env
+
+
+class _TerminateOnSuccess(gym.Wrapper):
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated or bool(obs["success"][0]), truncated, info
