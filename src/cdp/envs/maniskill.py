@@ -69,6 +69,12 @@ def batched_farthest_point_sample(points: torch.Tensor, valid: torch.Tensor, n: 
     :func:`cdp.envs.metaworld.farthest_point_sample` does for one cloud and with the same result.
     A cloud with fewer than ``n`` valid points repeats its points; one with none gives zeros.
     """
+    # Valid points first, in their order, and the rest cut off: the loop then runs over a few
+    # thousand points per cloud, not every pixel of the camera.
+    keep = int(valid.sum(1).max()) if valid.numel() else 0
+    order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :max(keep, 1)]
+    points = torch.gather(points, 1, order[..., None].expand(-1, -1, 3))
+    valid = torch.gather(valid, 1, order)
     B, P, _ = points.shape
     rows = torch.arange(B, device=points.device)
     dist = torch.where(valid, torch.inf, -torch.inf)                             # (B, P)
