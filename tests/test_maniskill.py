@@ -186,3 +186,80 @@ def test_batched_farthest_point_sampling_equals_the_one_cloud_version():
     out = batched_farthest_point_sample(pts, valid, 64)
     for b in range(3):
         assert torch.equal(out[b], farthest_point_sample(pts[b][valid[b]], 64))
+
+
+class _FakeBatchedManiSkill:
+    """What ManiSkillEnv reads of a GPU-batched ManiSkill env, for N envs on a CPU: per-env resets
+    (``options={"env_idx": ...}``), batched tensors, success when an env's own counter reaches its goal."""
+
+    def __init__(self, num_envs=4, goals=(3, 5, 4, 7)):
+        import gymnasium as gym
+        import numpy as np
+        from types import SimpleNamespace
+
+        self.num_envs, self.device, self.goals = num_envs, torch.device("cpu"), torch.tensor(goals)
+        self.single_action_space = gym.spaces.Box(-1, 1, (8,), np.float32)
+        self.count = torch.zeros(num_envs, dtype=torch.long)
+        self.resets = []
+        pose = lambda: SimpleNamespace(raw_pose=torch.zeros(num_envs, 7))  # noqa: E731
+        robot = SimpleNamespace(get_qpos=lambda: self.count[:, None].float().expand(-1, 9), pose=pose())
+        self.agent = SimpleNamespace(robot=robot, tcp=SimpleNamespace(pose=pose()))
+
+    def _object_state(self):
+        return {"thing": self.count[:, None].float().expand(-1, 7)}
+
+    def evaluate(self):
+        return {"success": self.count >= self.goals}
+
+    def _obs(self):
+        return torch.stack([self.count.float(), self.goals.float()], -1)
+
+    def reset(self, seed=None, options=None):
+        idx = (options or {}).get("env_idx", torch.arange(self.num_envs))
+        self.resets.append(idx.tolist())
+        self.count[idx] = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        assert action.shape == (self.num_envs, 8)
+        self.count += 1
+        success = self.evaluate()["success"]
+        return self._obs(), success.float(), success, torch.zeros_like(success), {"success": success}
+
+    def close(self):
+        pass
+
+
+def test_a_maniskill_batch_resets_each_env_on_its_own_in_a_collector(small_config):
+    """The GPU route's plumbing (one ManiSkill scene of N envs, batch [N], resets by "_reset"), on a CPU."""
+    from torchrl.collectors import Collector
+    from torchrl.envs import Compose, InitTracker, StepCounter, TransformedEnv
+
+    from cdp import CausalDiffusionPolicy
+    from cdp.actor import CDPActor
+    from cdp.envs import FrameStack
+    from cdp.envs.maniskill import ManiSkillEnv
+
+    fake = _FakeBatchedManiSkill()
+    base = ManiSkillEnv(fake, obs="state", terminate_on_success=True)
+    assert base.batch_size == (4,) and base.action_spec.shape == (4, 8)
+    env = TransformedEnv(base, Compose(FrameStack({"observation": (2,)}, 2), StepCounter(50), InitTracker()))
+    policy = CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, small_config)
+    collector = Collector(env, CDPActor(policy), frames_per_batch=4 * 16, total_frames=4 * 16,
+                          auto_register_policy_transforms=True)
+    try:
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown()
+    done = batch["next", "done"].reshape(4, -1)
+    for i, goal in enumerate(fake.goals.tolist()):
+        ends = done[i].nonzero().reshape(-1).tolist()
+        assert ends[:2] == [goal - 1, 2 * goal - 1], (i, ends)  # each env ends at its own goal, again and again
+        steps = batch["next", "step_count"][i].reshape(-1).tolist()
+        assert steps[:goal + 1] == list(range(1, goal + 1)) + [1]
+        assert int(batch["cdp", "step"][i, goal]) == 0  # the actor's state restarted with the env
+    # Resets went to the finished envs only, never to the whole batch after the first ones (the spec
+    # probe and the collector's start).
+    assert fake.resets[:2] == [[0, 1, 2, 3]] * 2, fake.resets[:6]
+    partial = fake.resets[2:]
+    assert all(len(r) < 4 for r in partial) and [0] in partial and [3] in partial, fake.resets

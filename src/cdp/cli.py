@@ -304,6 +304,9 @@ def cmd_eval(args):
     _at_least("--episodes", args.episodes, 1)
     _at_least("--num-envs", args.num_envs, 1)
     _at_least("--max-steps", args.max_steps, 1)
+    bad = [n for n in args.noise if not (n >= 0 and n < float("inf"))]
+    if bad:
+        raise CLIError(f"--noise takes standard deviations >= 0, got {bad}")
     ckpt = read_checkpoint(args.checkpoint)
     run = ckpt.get("run", {}) if isinstance(ckpt, dict) else {}
     policy = CausalDiffusionPolicy.load(args.checkpoint)

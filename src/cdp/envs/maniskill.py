@@ -98,7 +98,8 @@ class ManiSkillEnv(EnvBase):
     """A ManiSkill3 task as a TorchRL env with cdp's observation keys.
 
     Args:
-        env_id: a ManiSkill id (``"PickCube-v1"``, ``"LiftBarrier-cdp-v1"``).
+        env_id: a ManiSkill id (``"PickCube-v1"``, ``"LiftBarrier-cdp-v1"``), or a ManiSkill env
+            made already (its ``num_envs`` and observation mode are used as they are).
         obs: ``"state"``, ``"pixels"`` or ``"point_cloud"``.
         num_envs: envs ManiSkill simulates at once (more than 1 needs ``sim_backend="physx_cuda"``).
         image_size: camera resolution for ``pixels``.
@@ -121,6 +122,25 @@ class ManiSkillEnv(EnvBase):
                  sim_backend: str = "auto", device="cpu", seed: int = 0, workspace=None, **kwargs):
         if obs not in ("state", "pixels", "point_cloud"):
             raise ValueError(f"obs must be 'state', 'pixels' or 'point_cloud', got {obs!r}")
+        if isinstance(env_id, str):
+            self._env = self._make(env_id, obs, num_envs, image_size, depth_size, sim_backend, **kwargs)
+        else:  # an env made already (ManiSkill's BaseEnv, in the observation mode ``obs`` needs)
+            self._env = getattr(env_id, "unwrapped", env_id)
+            num_envs = int(self._env.num_envs)
+            env_id = type(self._env).__name__
+        batch = torch.Size([num_envs]) if num_envs > 1 else torch.Size([])
+        super().__init__(device=device, batch_size=batch)
+        self.env_id, self.obs_type, self.num_envs = env_id, obs, num_envs
+        self.num_points, self.terminate_on_success = num_points, terminate_on_success
+        base = self._env
+        self._agents = _agents(base)
+        self._uids = list(base.agent.agents_dict) if len(self._agents) > 1 else None
+        self.workspace = torch.tensor(workspace or getattr(base, "workspace", SINGLE_ARM_WORKSPACE))
+        self._rng = np.random.default_rng(seed)
+        self._make_specs()
+
+    @staticmethod
+    def _make(env_id, obs, num_envs, image_size, depth_size, sim_backend, **kwargs):
         import_sapien()
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers ManiSkill's tasks)
@@ -141,17 +161,7 @@ class ManiSkillEnv(EnvBase):
         made = gym.make(env_id, obs_mode=mode, control_mode="pd_joint_pos", num_envs=num_envs,
                         sim_backend=sim_backend, render_backend="none" if obs == "state" else "cpu",
                         reward_mode="sparse", **kwargs)
-        self._env = made.unwrapped  # ManiSkill's own wrappers (time limit, ...) are TorchRL's job here
-        batch = torch.Size([num_envs]) if num_envs > 1 else torch.Size([])
-        super().__init__(device=device, batch_size=batch)
-        self.env_id, self.obs_type, self.num_envs = env_id, obs, num_envs
-        self.num_points, self.terminate_on_success = num_points, terminate_on_success
-        base = self._env
-        self._agents = _agents(base)
-        self._uids = list(base.agent.agents_dict) if len(self._agents) > 1 else None
-        self.workspace = torch.tensor(workspace or getattr(base, "workspace", SINGLE_ARM_WORKSPACE))
-        self._rng = np.random.default_rng(seed)
-        self._make_specs()
+        return made.unwrapped  # ManiSkill's own wrappers (time limit, ...) are TorchRL's job here
 
     # ---- specs -------------------------------------------------------------------------
     def _make_specs(self):
