@@ -10,7 +10,7 @@ $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e ".[metaworld,maniskill,adroit,ray,dev]"
+	$(BIN)/python -m pip install -q -e ".[metaworld,maniskill,adroit,pusht,ray,dev]"
 	touch $@
 
 ## Mesa 25's lavapipe (a CPU Vulkan driver for SAPIEN / ManiSkill3) into .gl/; nothing system-wide.

@@ -19,6 +19,7 @@ from .config import CDPConfig
 __all__ = ["main", "PRESETS"]
 
 _OBS = ("state", "pixels", "point_cloud")
+_OBS_CHOICES = _OBS + ("keypoints",)  # Push-T's keypoints
 
 
 def _paper_presets() -> dict:
@@ -163,6 +164,7 @@ def cmd_collect(args):
     env_kwargs = {k: v for k, v in (("num_points", args.num_points), ("image_size", args.image_size)) if v}
     max_steps = args.max_steps or default_max_steps(args.env)
     ds = collect_demos(args.env, args.obs, episodes=args.episodes, seed=args.seed, max_steps=max_steps,
+                       end_at_success=args.end_at_success,
                        out=args.out, progress=not args.quiet, **env_kwargs)
     rate = ds.meta["expert_success_rate"]
     print(f"kept {ds.n_episodes} episodes ({len(ds)} frames); expert success {rate:.0%} over "
@@ -339,6 +341,7 @@ def cmd_quickstart(args):
     if not (data / "meta.json").exists():
         cmd_collect(argparse.Namespace(env=preset["env"], obs=preset["obs"], episodes=preset["collect"]["episodes"],
                                        seed=0, max_steps=preset["collect"]["max_steps"], out=data, num_points=None,
+                                       end_at_success=False,
                                        image_size=None, quiet=args.quiet))
     run = out / "run"
     resume = (run / "checkpoint.pt").exists()
@@ -363,10 +366,11 @@ def _parser():
 
     c = sub.add_parser("collect", help="scripted-expert demonstrations to a dataset folder")
     c.add_argument("--env", required=True)
-    c.add_argument("--obs", default="state", choices=_OBS)
+    c.add_argument("--obs", default="state", choices=_OBS_CHOICES)
     c.add_argument("--episodes", type=int, default=10)
     c.add_argument("--max-steps", type=int, default=None, help="episode cap (default: the env's, 200 for MetaWorld)")
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--end-at-success", action="store_true", help="end each demonstration at its first success")
     c.add_argument("--num-points", type=int)
     c.add_argument("--image-size", type=int)
     c.add_argument("--out", required=True, type=Path)
@@ -374,7 +378,7 @@ def _parser():
 
     t = sub.add_parser("train", help="train a policy on a dataset")
     t.add_argument("--env")
-    t.add_argument("--obs", choices=_OBS)
+    t.add_argument("--obs", choices=_OBS_CHOICES)
     t.add_argument("--data", required=True, type=Path)
     t.add_argument("--out", required=True, type=Path)
     t.add_argument("--preset", help=f"one of: {', '.join(sorted(PRESETS))}")
@@ -391,7 +395,7 @@ def _parser():
     e = sub.add_parser("eval", help="evaluate a checkpoint")
     e.add_argument("--checkpoint", required=True, type=Path)
     e.add_argument("--env")
-    e.add_argument("--obs", choices=_OBS)
+    e.add_argument("--obs", choices=_OBS_CHOICES)
     e.add_argument("--episodes", type=int, default=20)
     e.add_argument("--max-steps", type=int)
     e.add_argument("--seed", type=int, default=100_000)
@@ -403,7 +407,7 @@ def _parser():
     i = sub.add_parser("import", help="external demonstrations (a Minari dataset) to a dataset folder")
     i.add_argument("--minari", required=True, metavar="DATASET_ID", help="e.g. D4RL/hammer/expert-v2")
     i.add_argument("--env", help="the cdp env the demonstrations are for (e.g. adroit/hammer)")
-    i.add_argument("--obs", default="state", choices=_OBS)
+    i.add_argument("--obs", default="state", choices=_OBS_CHOICES)
     i.add_argument("--local", action="store_true", help="read the local Minari cache ($MINARI_DATASETS_PATH)")
     i.add_argument("--out", required=True, type=Path)
 

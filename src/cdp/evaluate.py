@@ -13,7 +13,7 @@ def _noise_transforms(obs: str, noise: float):
         return ()
     from .envs import GaussianNoise
 
-    key = {"state": "observation", "pixels": "pixels", "point_cloud": "point_cloud"}[obs]
+    key = {"state": "observation", "pixels": "pixels", "point_cloud": "point_cloud", "keypoints": "keypoints"}[obs]
     return (GaussianNoise(key, std=noise, seed=0),)
 
 

@@ -115,11 +115,13 @@ def _versions() -> dict:
 
 def collect_demos(env_name: str, obs: str = "state", episodes: int = 10, seed: int = 0, max_steps: int = 200,
                   out=None, keep_failures: bool = False, max_attempts: int | None = None, progress: bool = True,
-                  **env_kwargs) -> DemoDataset:
+                  end_at_success: bool = False, **env_kwargs) -> DemoDataset:
     """Run the env's scripted expert until the dataset holds ``episodes`` successful episodes.
 
     Uses the same TorchRL ``Collector`` that evaluates policies, one episode per batch. Failed
-    episodes are dropped (as 3D Diffusion Policy does) unless ``keep_failures``.
+    episodes are dropped (as 3D Diffusion Policy does) unless ``keep_failures``. Episodes run to
+    ``max_steps`` (MetaWorld's demonstrations go on past success) or, with ``end_at_success``,
+    end at their first success (as Push-T's human demonstrations do).
 
     With ``out``, every kept episode is appended to the dataset there as soon as it ends, so an
     interrupted collection keeps its finished episodes, and calling this again with the same
@@ -140,7 +142,8 @@ def collect_demos(env_name: str, obs: str = "state", episodes: int = 10, seed: i
         _check_replaceable(out)  # a file, or a folder of someone else's files: refused
         if any(out.iterdir()):
             meta = _read_meta(out)
-            made = {"env": env_name, "obs": obs, "env_kwargs": env_kwargs, "max_steps": max_steps}
+            made = {"env": env_name, "obs": obs, "env_kwargs": env_kwargs, "max_steps": max_steps,
+                    "end_at_success": end_at_success}
             for field, value in made.items():
                 if json_norm(meta.get(field)) != json_norm(value):
                     raise DatasetError(f"{out} holds demonstrations with {field}={meta.get(field)!r}; this "
@@ -148,7 +151,8 @@ def collect_demos(env_name: str, obs: str = "state", episodes: int = 10, seed: i
             have, prior_attempts = int(meta["episodes"]), int(meta.get("attempts", 0))
             if have >= episodes:
                 return DemoDataset.load(out)
-    env = make_env(env_name, obs=obs, max_steps=max_steps, seed=seed + prior_attempts, **env_kwargs)
+    env = make_env(env_name, obs=obs, max_steps=max_steps, seed=seed + prior_attempts,
+                   terminate_on_success=end_at_success, **env_kwargs)
     obs_keys = list(policy_observation_shapes(env))
     expert = make_expert(env_name)
     need = episodes - have
@@ -162,7 +166,7 @@ def collect_demos(env_name: str, obs: str = "state", episodes: int = 10, seed: i
     def meta_of(frames) -> dict:
         return {
             "env": env_name, "obs": obs, "expert": type(expert).__name__, "seed": seed, "max_steps": max_steps,
-            "env_kwargs": env_kwargs, "keep_failures": keep_failures,
+            "env_kwargs": env_kwargs, "keep_failures": keep_failures, "end_at_success": end_at_success,
             "obs_keys": [_key_to_json(k) for k in obs_keys],
             "obs_shapes": {str(k): list(frames.get(k).shape[1:]) for k in obs_keys},
             "action_dim": int(frames.get("action").shape[-1]),

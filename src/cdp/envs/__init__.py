@@ -147,6 +147,18 @@ def _register_builtin():
     # No expert: Adroit's demonstrations are D4RL's, through `cdp import --minari`.
     register_env("adroit", adroit, ("hammer", "pen"), None, max_steps={"hammer": 200, "pen": 100})
 
+    def pusht(task, **kw):
+        from .pusht import make_pusht_gym
+
+        return make_pusht_gym(task, **kw)
+
+    def pusht_expert(task):
+        from .pusht import PushTExpert
+
+        return PushTExpert(task)
+
+    register_env("pusht", pusht, ("push-t",), pusht_expert, max_steps={"push-t": 300})
+
     # Caps leave the experts (first success at ~90, ~125, ~95 and ~210 steps) room to finish.
     register_env("maniskill", maniskill, ("pick-cube", "stack-cube"), maniskill_expert,
                  max_steps={"pick-cube": 120, "stack-cube": 160})
