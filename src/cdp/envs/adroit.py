@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from .metaworld import farthest_point_sample, unproject_depth
+from .mujoco_views import MujocoViews
 
 __all__ = ["ADROIT_TASKS", "AdroitObservations", "make_adroit_gym"]
 
@@ -32,18 +32,15 @@ ADROIT_TASKS = {"hammer": "AdroitHandHammer-v1", "pen": "AdroitHandPen-v1"}
 WORKSPACE = ((-0.4, -0.55, 0.01), (0.4, 0.3, 0.6))
 
 
-class AdroitObservations(gym.Wrapper):
+class AdroitObservations(MujocoViews):
     """Turns an Adroit env's observation into the dict of keys above (rendering headless)."""
 
     def __init__(self, env, obs: str = "state", image_size: int = 84, num_points: int = 512,
                  camera: str = "vil_camera", depth_size: int = 128, workspace=None):
-        super().__init__(env)
+        super().__init__(env, camera, image_size, depth_size, workspace or WORKSPACE, num_points)
         if obs not in ("state", "pixels", "point_cloud"):
             raise ValueError(f"obs must be 'state', 'pixels' or 'point_cloud', got {obs!r}")
-        self.obs_type, self.image_size, self.num_points = obs, image_size, num_points
-        self.camera, self.depth_size = camera, depth_size
-        self.workspace = np.asarray(workspace or WORKSPACE, dtype=np.float64)
-        self._renderers = {}
+        self.obs_type = obs
         base = env.unwrapped
         self.n_hand = int(base.model.nu)
         box = gym.spaces.Box
@@ -57,30 +54,6 @@ class AdroitObservations(gym.Wrapper):
         if obs == "point_cloud":
             spaces["point_cloud"] = box(-np.inf, np.inf, (num_points, 3), np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
-
-    def _render(self, depth: bool):
-        import mujoco
-
-        base = self.env.unwrapped
-        size = self.depth_size if depth else self.image_size
-        if depth not in self._renderers:
-            self._renderers[depth] = mujoco.Renderer(base.model, size, size)
-            if depth:
-                self._renderers[depth].enable_depth_rendering()
-        r = self._renderers[depth]
-        r.update_scene(base.data, camera=self.camera)
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        return r.render()
-
-    def point_cloud(self) -> np.ndarray:
-        base = self.env.unwrapped
-        cam = base.model.camera(self.camera).id
-        pts = unproject_depth(self._render(depth=True), base.model.cam_fovy[cam], base.data.cam_xpos[cam],
-                              base.data.cam_xmat[cam])
-        low, high = self.workspace
-        pts = pts[np.all((pts >= low) & (pts <= high), axis=1)]
-        return farthest_point_sample(torch.from_numpy(pts).float(), self.num_points).numpy()
 
     def _observe(self, state, info):
         out = {"success": np.array([bool(info.get("success", False))], dtype=np.bool_)}
@@ -97,16 +70,6 @@ class AdroitObservations(gym.Wrapper):
     def reset(self, **kwargs):
         state, info = self.env.reset(**kwargs)
         return self._observe(state, {}), info
-
-    def step(self, action):
-        state, reward, terminated, truncated, info = self.env.step(action)
-        return self._observe(state, info), reward, terminated, truncated, info
-
-    def close(self):
-        for r in self._renderers.values():
-            r.close()
-        self._renderers = {}
-        return super().close()
 
 
 def make_adroit_gym(task: str, obs: str = "state", seed: int = 0, terminate_on_success: bool = False,

@@ -48,57 +48,19 @@ WORKSPACE = {
 }
 
 
-def unproject_depth(depth: np.ndarray, fovy_deg: float, cam_pos: np.ndarray, cam_mat: np.ndarray) -> np.ndarray:
-    """World-frame points of a MuJoCo depth image (rows top-down, as ``mujoco.Renderer`` returns them).
-
-    A MuJoCo camera looks down its -z axis with +y up; ``depth`` is the
-    distance along that axis.
-    """
-    H, W = depth.shape
-    f = 0.5 * H / np.tan(np.deg2rad(fovy_deg) / 2)
-    u = np.arange(W) + 0.5 - W / 2
-    v = np.arange(H) + 0.5 - H / 2
-    uu, vv = np.meshgrid(u, v)
-    cam = np.stack([uu * depth / f, -vv * depth / f, -depth], axis=-1).reshape(-1, 3)
-    return cam @ cam_mat.reshape(3, 3).T + cam_pos
+from .mujoco_views import MujocoViews, farthest_point_sample, unproject_depth  # noqa: E402
 
 
-def farthest_point_sample(points: torch.Tensor, n: int) -> torch.Tensor:
-    """``n`` points by farthest-point sampling, starting from the first (deterministic).
-
-    With fewer than ``n`` points the cloud is padded by repeating its points.
-    """
-    N = points.shape[0]
-    if N == 0:
-        return points.new_zeros(n, points.shape[1])
-    if N <= n:
-        return points[torch.arange(n) % N]
-    chosen = torch.empty(n, dtype=torch.long)
-    dist = torch.full((N,), float("inf"))
-    idx = 0
-    for i in range(n):
-        chosen[i] = idx
-        dist = torch.minimum(dist, (points - points[idx]).pow(2).sum(-1))
-        idx = int(dist.argmax())
-    return points[chosen]
-
-
-class MetaWorldObservations(gym.Wrapper):
+class MetaWorldObservations(MujocoViews):
     """Turns a MetaWorld env's observation into the dict of keys above (rendering headless)."""
 
     def __init__(self, env, obs: str = "state", image_size: int = 84, num_points: int = 512,
                  camera: str = "corner2", workspace=None, depth_size: int = 128):
-        super().__init__(env)
+        # Depth is rendered finer than images: at 84 x 84 the crop keeps fewer than 512 distinct points.
+        super().__init__(env, camera, image_size, depth_size, workspace or WORKSPACE["default"], num_points)
         if obs not in ("state", "pixels", "point_cloud"):
             raise ValueError(f"obs must be 'state', 'pixels' or 'point_cloud', got {obs!r}")
         self.obs_type = obs
-        self.image_size = image_size
-        # Depth is rendered finer than images: at 84 x 84 the crop keeps fewer than 512 distinct points.
-        self.depth_size = depth_size
-        self.num_points = num_points
-        self.camera = camera
-        self.workspace = np.asarray(workspace or WORKSPACE["default"], dtype=np.float64)
-        self._renderers = {}
         box = gym.spaces.Box
         spaces = {"expert_state": box(-np.inf, np.inf, (39,), np.float64),
                   "success": box(0, 1, (1,), np.bool_)}
@@ -112,21 +74,6 @@ class MetaWorldObservations(gym.Wrapper):
             spaces["point_cloud"] = box(-np.inf, np.inf, (num_points, 3), np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
 
-    def _render(self, depth: bool):
-        import mujoco
-
-        base = self.env.unwrapped
-        size = self.depth_size if depth else self.image_size
-        if depth not in self._renderers:
-            self._renderers[depth] = mujoco.Renderer(base.model, size, size)
-        r = self._renderers[depth]
-        if depth:
-            r.enable_depth_rendering()
-        r.update_scene(base.data, camera=self.camera)
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        return r.render()
-
     def upright(self, image: np.ndarray) -> np.ndarray:
         """The image as a person would hold the camera.
 
@@ -137,15 +84,6 @@ class MetaWorldObservations(gym.Wrapper):
         base = self.env.unwrapped
         up = base.data.cam_xmat[base.model.camera(self.camera).id].reshape(3, 3)[:, 1]
         return np.ascontiguousarray(image[::-1, ::-1]) if up[2] < 0 else image
-
-    def point_cloud(self) -> np.ndarray:
-        base = self.env.unwrapped
-        cam = base.model.camera(self.camera).id
-        depth = self._render(depth=True)
-        pts = unproject_depth(depth, base.model.cam_fovy[cam], base.data.cam_xpos[cam], base.data.cam_xmat[cam])
-        low, high = self.workspace
-        pts = pts[np.all((pts >= low) & (pts <= high), axis=1)]
-        return farthest_point_sample(torch.from_numpy(pts).float(), self.num_points).numpy()
 
     def _observe(self, state, info):
         state = np.asarray(state, dtype=np.float64)
@@ -169,16 +107,6 @@ class MetaWorldObservations(gym.Wrapper):
         state = np.array(state, dtype=np.float64)
         state[-3:] = base._get_pos_goal()
         return self._observe(state, {}), info
-
-    def step(self, action):
-        state, reward, terminated, truncated, info = self.env.step(action)
-        return self._observe(state, info), reward, terminated, truncated, info
-
-    def close(self):
-        for r in self._renderers.values():
-            r.close()
-        self._renderers = {}
-        return super().close()
 
 
 def make_metaworld_gym(task: str, obs: str = "state", seed: int = 0, terminate_on_success: bool = False,
