@@ -346,4 +346,5 @@ def test_a_dataset_larger_than_the_memory_budget_trains_without_being_loaded(tmp
     assert proc.returncode == 0, proc.stderr[-3000:]
     growth, steps = proc.stdout.split("GROWTH")[1].split()
     assert int(steps) == 5
+    print(f"anonymous memory growth {float(growth):.1f} MB")
     assert float(growth) < 100, f"training grew the process by {growth} MB over a {size / 1e6:.0f} MB dataset"

@@ -5,9 +5,10 @@ Keys, as the MetaWorld envs give them:
 - ``"observation"``: the suite's state vector (46-d hammer, 45-d pen), ``obs="state"``;
 - ``"agent_pos"``: the hand's actuated joint positions (26 hammer, 24 pen), beside
   ``"pixels"`` (``uint8 [3, H, W]``, 84 x 84 by default) or ``"point_cloud"``;
-- ``"point_cloud"``: 3D Diffusion Policy's Adroit setting: depth from one camera
-  (``vil_camera``), unprojected to the world, cut to the workspace box, farthest-point sampled
-  (512 points by default);
+- ``"point_cloud"``: 3D Diffusion Policy's Adroit recipe: depth from one camera, unprojected to
+  the world, cut to a workspace box, farthest-point sampled (512 points by default). The camera
+  is ``vil_camera`` for both tasks (DP3's for pen; its hammer camera ``top`` belongs to DP3's own
+  assets, not to gymnasium-robotics' model); the box is ours, around the hand, tools and targets;
 - ``"success"``: the suite's own success flag.
 
 No scripted expert exists for these tasks: demonstrations are D4RL's expert datasets through
