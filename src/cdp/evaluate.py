@@ -21,7 +21,7 @@ def _noise_transforms(obs: str, noise: float):
 def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_steps: int = 200, seed: int = 100_000,
              n_envs: int = 1, noise: float = 0.0, use_cache: bool = True, progress: bool = False,
              env_kwargs: dict | None = None, return_frames: bool = False) -> dict:
-    """Success rate, mean return and mean episode length of ``policy`` on ``episodes`` episodes.
+    """Success rate, mean return, mean best-step reward and mean length of ``policy`` on ``episodes`` episodes.
 
     Episodes end at their first success (MetaWorld's evaluation rule) or at
     ``max_steps``. Each of the ``n_envs`` envs (a ``ParallelEnv`` when more
@@ -58,7 +58,7 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     quota = math.ceil(episodes / n_envs)
     collector = Collector(env, actor, frames_per_batch=max_steps * n_envs, total_frames=-1,
                           auto_register_policy_transforms=True, postproc=exclude_state)
-    running = [{"return": 0.0, "length": 0, "success": False} for _ in range(n_envs)]
+    running = [{"return": 0.0, "length": 0, "success": False, "max_reward": -math.inf} for _ in range(n_envs)]
     done_eps = [[] for _ in range(n_envs)]
     frames = []
     bar = tqdm(total=quota * n_envs, desc=f"eval {env_name}", unit="ep", disable=not progress)
@@ -74,13 +74,14 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
                 for t in range(reward.shape[1]):
                     r = running[i]
                     r["return"] += float(reward[i, t])
+                    r["max_reward"] = max(r["max_reward"], float(reward[i, t]))
                     r["length"] += 1
                     r["success"] |= bool(success[i, t])
                     if done[i, t]:
                         if len(done_eps[i]) < quota:
                             done_eps[i].append(dict(r))
                             bar.update(1)
-                        running[i] = {"return": 0.0, "length": 0, "success": False}
+                        running[i] = {"return": 0.0, "length": 0, "success": False, "max_reward": -math.inf}
             if all(len(d) >= quota for d in done_eps):
                 break
     finally:
@@ -94,6 +95,8 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
         "success_rate": sum(e["success"] for e in eps) / len(eps),
         "mean_return": sum(e["return"] for e in eps) / len(eps),
         "mean_length": sum(e["length"] for e in eps) / len(eps),
+        # The best step of each episode (Push-T: coverage / 0.95, capped at 1; MetaWorld: success flags).
+        "mean_max_reward": sum(e["max_reward"] for e in eps) / len(eps),
         "env": env_name, "obs": obs, "noise": noise, "seed": seed,
     }
     if return_frames and frames:
