@@ -116,13 +116,15 @@ class _ArmView:
 class Script:
     """The helpers a task script uses: move arms, ramp grippers, hold; one generator per episode."""
 
-    def __init__(self, planners, read_state):
+    def __init__(self, planners, state: np.ndarray):
         self.planners = planners
-        self.read = read_state  # -> the current expert_state row (numpy)
+        self.state = state  # the env's current expert_state row, updated by the expert every step
         self.n_arms = len(planners)
-        state = self.read()
         self.target = [self.arm(i).qpos[:7].copy() for i in range(self.n_arms)]
         self.grip = [OPEN] * self.n_arms
+
+    def read(self) -> np.ndarray:
+        return self.state
 
     def arm(self, i: int) -> _ArmView:
         return _ArmView(self.read(), i)
@@ -185,9 +187,6 @@ class PlanningExpert(TensorDictModuleBase):
         self._runs: dict = {}
         self.failures = 0
 
-    def _start(self, row: int, rows: dict):
-        s = Script(self.planners, lambda: rows[row])
-        return s, self.script(s)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = tensordict.get("expert_state")
@@ -195,14 +194,13 @@ class PlanningExpert(TensorDictModuleBase):
         init = tensordict.get("is_init", None)
         init = (torch.ones(flat.shape[0], dtype=torch.bool) if init is None
                 else init.reshape(-1).cpu())
-        rows = {i: flat[i] for i in range(flat.shape[0])}
-        self._rows = rows
         actions = []
         for i in range(flat.shape[0]):
             if bool(init[i]) or i not in self._runs:
-                self._runs[i] = self._start(i, rows)
+                s = Script(self.planners, flat[i])
+                self._runs[i] = (s, self.script(s))
             s, gen = self._runs[i]
-            s.read = (lambda i=i: self._rows[i])
+            s.state = flat[i]
             try:
                 actions.append(next(gen))
             except StopIteration:
