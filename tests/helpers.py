@@ -3,6 +3,11 @@ import torch
 from tensordict import TensorDict
 
 
+# A model and trainer small enough for the CLI tests (`cdp train --set *TINY`).
+TINY = ["d_model=32", "n_layers=1", "history=8", "n_valid=4", "n_redundant=0", "chunk=4", "cyclic_period=16",
+        "batch_size=8", "warmup_steps=2", "log_every=1", "checkpoint_every=2"]
+
+
 def window_batch(cfg, obs_shapes, action_dim, B, generator=None, obs_dtype=torch.float32):
     """A random batch of training windows, in the layout ``CausalDiffusionPolicy.loss`` reads."""
     g = generator

@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import TINY
+
 from cdp.cli import main as cli
 from cdp.envs import make_env, make_expert
 
@@ -87,10 +89,8 @@ def test_training_from_a_small_local_adroit_dataset(tmp_path, monkeypatch, capsy
     data = tmp_path / "hammer"
     assert cli(["import", "--minari", "cdp-test/hammer/random-v0", "--local", "--env", "adroit/hammer",
                 "--out", str(data)]) == 0
-    tiny = ["d_model=32", "n_layers=1", "history=8", "n_valid=4", "n_redundant=0", "chunk=4", "cyclic_period=16",
-            "batch_size=8", "warmup_steps=1"]
     assert cli(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--steps", "2", "--eval-episodes", "0",
-                "--quiet", "--set", *tiny]) == 0
+                "--quiet", "--set", *TINY]) == 0
     capsys.readouterr()
     assert cli(["eval", "--checkpoint", str(tmp_path / "run" / "checkpoint.pt"), "--episodes", "1", "--max-steps", "5",
                 "--quiet", "--json", str(tmp_path / "e.json")]) == 0

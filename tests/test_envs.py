@@ -127,6 +127,8 @@ def test_a_simulator_added_in_one_file_runs_collect_train_eval(tmp_path):
     import sys
     from pathlib import Path
 
+    from helpers import TINY
+
     env = {**os.environ, "CDP_ENV_PLUGINS": "fake_dexart",
            "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
 
@@ -140,8 +142,7 @@ def test_a_simulator_added_in_one_file_runs_collect_train_eval(tmp_path):
               str(tmp_path / "d"), "--quiet")
     assert "expert success 100%" in out
     cdp("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--steps", "2", "--eval-episodes", "0",
-        "--quiet", "--set", "d_model=32", "n_layers=1", "history=8", "n_valid=4", "n_redundant=0", "chunk=4",
-        "cyclic_period=16", "batch_size=8", "warmup_steps=1")
+        "--quiet", "--set", *TINY)
     shown = cdp("eval", "--checkpoint", str(tmp_path / "r" / "checkpoint.pt"), "--episodes", "1", "--quiet")
     assert "| dexart/laptop | point_cloud | 0.0 | 1 |" in shown
     # Without the plugin the env is unknown, and the message lists what is known.

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import TINY
+
 from cdp.cli import main as cli
 from cdp.data import DemoDataset
 
@@ -62,10 +64,8 @@ def test_a_local_minari_dataset_imports_and_trains(tmp_path, monkeypatch, capsys
     assert ds.frames["success"].any(), "the expert's success flags came through Minari's infos"
     meta = json.loads((out / "meta.json").read_text())
     assert meta["source"] == {"minari": "cdp-test/reach/expert-v0"} and meta["env"] == "metaworld/reach"
-    tiny = ["d_model=32", "n_layers=1", "history=8", "n_valid=4", "n_redundant=0", "chunk=4", "cyclic_period=16",
-            "batch_size=8", "warmup_steps=1", "log_every=1"]
     assert cli(["train", "--data", str(out), "--out", str(tmp_path / "run"), "--steps", "3", "--eval-episodes", "0",
-                "--quiet", "--set", *tiny]) == 0
+                "--quiet", "--set", *TINY]) == 0
     assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["step"] == 3
     # Offline, a dataset that is not in the local cache is one clear line.
     assert cli(["import", "--minari", "cdp-test/none/expert-v0", "--local", "--out", str(tmp_path / "none")]) == 2

@@ -19,8 +19,9 @@ from cdp.cli import main as cli
 from cdp.data import DemoDataset
 from cdp.train import LOCK, Trainer, TrainConfig
 
-TINY = ["d_model=32", "n_layers=1", "history=8", "n_valid=4", "n_redundant=0", "chunk=4", "cyclic_period=16",
-        "batch_size=8", "warmup_steps=2", "log_every=1", "checkpoint_every=2", "dropout=0.1"]
+from helpers import TINY as _TINY  # noqa: E402
+
+TINY = [*_TINY, "dropout=0.1"]  # dropout on: the seed must fix it too
 CFG = CDPConfig(history=8, n_valid=4, n_redundant=0, chunk=4, d_model=32, n_layers=1, cyclic_period=16)
 
 

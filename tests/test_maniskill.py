@@ -7,6 +7,8 @@ import sys
 import pytest
 import torch
 
+from helpers import TINY
+
 from cdp.cli import main as cli
 from cdp.envs import default_max_steps, list_envs, make_env, make_expert
 
@@ -112,10 +114,8 @@ def test_collect_train_eval_on_lift_barrier_through_the_cli(tmp_path, capsys):
     assert cli(["collect", "--env", "robofactory/lift-barrier", "--obs", "point_cloud", "--episodes", "2",
                 "--num-points", "64", "--out", str(data), "--quiet"]) == 0
     assert "expert success 100%" in capsys.readouterr().out
-    tiny = ["d_model=32", "n_layers=1", "history=8", "n_valid=4", "n_redundant=0", "chunk=4", "cyclic_period=16",
-            "batch_size=8", "warmup_steps=2", "log_every=1", "checkpoint_every=2"]
     assert cli(["train", "--data", str(data), "--out", str(run), "--steps", "3", "--eval-episodes", "0",
-                "--quiet", "--set", *tiny]) == 0
+                "--quiet", "--set", *TINY]) == 0
     assert cli(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--episodes", "1", "--max-steps", "6",
                 "--quiet", "--json", str(tmp_path / "e.json")]) == 0
     assert "| robofactory/lift-barrier | point_cloud | 0.0 | 1 |" in capsys.readouterr().out

@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import TINY
+
 from cdp.cli import main as cli
 from cdp.envs import default_max_steps, make_env, make_expert
 
@@ -58,10 +60,8 @@ def test_collect_train_eval_on_pusht_through_the_cli(tmp_path, capsys):
     assert cli(["collect", "--env", "pusht/push-t", "--obs", "keypoints", "--episodes", "2", "--out", str(data),
                 "--quiet"]) == 0
     assert "expert success 100%" in capsys.readouterr().out
-    tiny = ["d_model=32", "n_layers=1", "history=8", "n_valid=4", "n_redundant=0", "chunk=4", "cyclic_period=16",
-            "batch_size=8", "warmup_steps=1"]
     assert cli(["train", "--data", str(data), "--out", str(run), "--steps", "2", "--eval-episodes", "0", "--quiet",
-                "--set", *tiny]) == 0
+                "--set", *TINY]) == 0
     assert cli(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--episodes", "1", "--max-steps", "5", "--quiet",
                 "--json", str(tmp_path / "e.json")]) == 0
     assert "| pusht/push-t | keypoints | 0.0 | 1 |" in capsys.readouterr().out

@@ -14,8 +14,7 @@ from cdp.cli import main as cli
 from cdp.data import DemoDataset
 from cdp.train import Trainer, TrainConfig
 
-TINY = ["d_model=32", "n_layers=1", "history=8", "n_valid=4", "n_redundant=0", "chunk=4", "cyclic_period=16",
-        "batch_size=8", "warmup_steps=2", "log_every=1", "checkpoint_every=2"]
+from helpers import TINY  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.data import Composite
 
 from .config import CDPConfig
+from .data.windows import assemble_windows, is_window_sample
 from .modules.diffusion import DiffusionSampler
 from .modules.encoders import ENCODERS, check_observation, frame_kind
 from .normalizer import Normalizer
@@ -238,8 +239,6 @@ class CausalDiffusionPolicy(TensorDictSequential):
         A ``[B, K]`` sample of :class:`~cdp.data.WindowSampler` (``rb.sample()``) is put in that
         layout first. Returns a tensordict with ``"loss"``.
         """
-        from .data.windows import assemble_windows, is_window_sample
-
         if is_window_sample(batch):
             batch = assemble_windows(batch, self.config, self.obs_keys)
         cfg = self.config

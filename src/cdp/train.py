@@ -22,7 +22,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from .data import DemoDataset, WindowSampler, fit_normalizer, windows_buffer
-from .data.windows import assemble_windows
+from .data.windows import assemble_windows, stored_frames
 from .policy import CausalDiffusionPolicy, atomic_save, read_checkpoint
 
 __all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT", "RunFolderError", "claim_run_folder", "run_lock"]
@@ -336,8 +336,7 @@ class Trainer:
             buffer = data
         else:
             raise TypeError(f"Trainer: data must be a DemoDataset or a TensorDictReplayBuffer, got {type(data).__name__}")
-        storage = buffer.storage
-        inner = storage._storage if hasattr(storage, "_storage") else storage[:len(storage)]
+        inner = stored_frames(buffer.storage)
         missing = [k for k in ["action", *self.policy.obs_keys] if k not in inner.keys(True, True)]
         if missing:
             raise ValueError(f"Trainer: the data has no {missing} (it has {sorted(map(str, inner.keys(True, True)))})")

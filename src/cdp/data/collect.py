@@ -10,7 +10,7 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs.transforms import Transform
 
 from .storage import DatasetError, DemoDataset, _check_replaceable, _key_to_json, _read_meta
-from .windows import WindowSampler
+from .windows import WindowSampler, stored_frames
 
 __all__ = ["DropActorState", "state_free_replay_buffer", "collect_demos", "fit_normalizer", "windows_buffer"]
 
@@ -62,20 +62,6 @@ def windows_buffer(data, config, batch_size: int, generator: torch.Generator | N
                                   batch_size=batch_size)
 
 
-def _column(data, key, start, stop):
-    if isinstance(data, DemoDataset):
-        return data.frames.get(key)[start:stop]
-    inner = data._storage if hasattr(data, "_storage") else data[:len(data)]
-    return inner.get(key)[start:stop]
-
-
-def _keys(data):
-    if isinstance(data, DemoDataset):
-        return set(data.frames.keys(True, True))
-    inner = data._storage if hasattr(data, "_storage") else data[:len(data)]
-    return set(inner.keys(True, True))
-
-
 def fit_normalizer(policy, data, chunk: int = 65_536) -> None:
     """Fit the policy's normaliser (actions and vector observations) to the data's range.
 
@@ -84,15 +70,16 @@ def fit_normalizer(policy, data, chunk: int = 65_536) -> None:
     """
     if isinstance(data, TensorDictReplayBuffer):
         data = data.storage
-    n = len(data)
-    keys = _keys(data)
+    frames = data.frames if isinstance(data, DemoDataset) else stored_frames(data)
+    n = frames.batch_size[0]
+    keys = set(frames.keys(True, True))
     for key in ["action", *policy.state_keys]:
         if key not in keys:
             raise DatasetError(f"the data has no {'observation ' if key != 'action' else ''}{key!r} that the policy "
                                f"reads (it has {sorted(map(str, keys))})")
         low = high = None
         for start in range(0, n, chunk):
-            x = _column(data, key, start, min(n, start + chunk))
+            x = frames.get(key)[start:min(n, start + chunk)]
             x = x.reshape(-1, x.shape[-1]).float()
             lo, hi = x.min(0).values, x.max(0).values
             low = lo if low is None else torch.minimum(low, lo)

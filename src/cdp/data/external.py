@@ -19,17 +19,9 @@ import torch
 from tensordict import TensorDict
 
 from .storage import DatasetError, DemoDataset
+from .windows import bounds_from_ids
 
 __all__ = ["from_minari"]
-
-
-def _steps(episode: torch.Tensor) -> torch.Tensor:
-    n = episode.shape[0]
-    boundary = torch.ones(n, dtype=torch.bool)
-    boundary[1:] = episode[1:] != episode[:-1]
-    starts = boundary.nonzero().squeeze(-1)
-    first = starts[torch.cumsum(boundary.long(), 0) - 1]
-    return torch.arange(n) - first
 
 
 def _tree(observations, steps: int) -> dict:
@@ -92,7 +84,7 @@ def from_minari(dataset_id: str, env: str | None = None, obs: str = "state", loc
         obs_keys.append(key)
     frames.set("action", torch.cat(columns["action"]))
     frames.set("episode", episode)
-    frames.set("step", _steps(episode))
+    frames.set("step", torch.arange(n) - bounds_from_ids(episode)[0])
     frames.set("success", torch.cat(columns["success"]))
     meta = {"env": env, "obs": obs, "source": {"minari": dataset_id}, "obs_keys": obs_keys,
             "obs_shapes": {k: list(frames.get(k).shape[1:]) for k in obs_keys},

@@ -22,12 +22,37 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data.replay_buffers.samplers import Sampler
 
-__all__ = ["WindowSampler", "assemble_windows", "episode_bounds", "is_window_sample"]
+__all__ = ["WindowSampler", "assemble_windows", "episode_bounds", "is_window_sample", "stored_frames",
+           "bounds_from_ids"]
 
 # Keys the sampler's info puts into a sample (TensorDictReplayBuffer.sample writes info into the data).
 WINDOW_VALID = "_cdp_window_valid"   # [B, K] bool: the slot lies inside its episode
 WINDOW_STEP = "_cdp_window_step"     # [B, K] (same value along K): t - episode start
 WINDOW_STACKED = "_cdp_window_stacked"  # [B, K] (all equal): the storage stacks the T_o frames
+
+
+def stored_frames(storage) -> TensorDictBase:
+    """The frames a TorchRL storage holds, as a view (a tensor storage's own tensordict cut to its
+    length, so a memmap storage is not read): columns are read from it one key at a time."""
+    n = len(storage)
+    inner = getattr(storage, "_storage", None)
+    return inner[:n] if isinstance(inner, TensorDictBase) else storage[:n]
+
+
+def bounds_from_ids(ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(start, end) index, inclusive, of every frame's episode, from per-frame episode ids."""
+    n = ids.shape[0]
+    boundary = torch.ones(n, dtype=torch.bool)
+    boundary[1:] = ids[1:] != ids[:-1]
+    return _bounds(boundary)
+
+
+def _bounds(boundary: torch.Tensor):
+    n = boundary.shape[0]
+    starts = boundary.nonzero().squeeze(-1)
+    ends = torch.cat([starts[1:] - 1, torch.tensor([n - 1])])
+    ep = torch.cumsum(boundary.long(), 0) - 1
+    return starts[ep], ends[ep]
 
 
 def episode_bounds(storage, traj_key=None, end_key=("next", "done")) -> tuple[torch.Tensor, torch.Tensor]:
@@ -40,25 +65,19 @@ def episode_bounds(storage, traj_key=None, end_key=("next", "done")) -> tuple[to
     n = len(storage)
     if n == 0:
         raise ValueError("WindowSampler: the storage is empty")
-    data = storage[:n] if not hasattr(storage, "_storage") else storage._storage[:n]
+    data = stored_frames(storage)
     keys = set(data.keys(True, True))
     candidates = [traj_key] if traj_key is not None else ["episode", ("collector", "traj_ids")]
     key = next((k for k in candidates if k in keys), None)
     if key is not None:
-        ids = data.get(key).reshape(n, -1)[:, 0]
-        boundary = torch.ones(n, dtype=torch.bool)
-        boundary[1:] = ids[1:] != ids[:-1]
-    elif end_key in keys:
+        return bounds_from_ids(data.get(key).reshape(n, -1)[:, 0])
+    if end_key in keys:
         done = data.get(end_key).reshape(n, -1).any(-1)
         boundary = torch.ones(n, dtype=torch.bool)
         boundary[1:] = done[:-1]
-    else:
-        raise KeyError(f"WindowSampler: the storage has no episode ids ({candidates}) nor done flags "
-                       f"({end_key!r}); its keys: {sorted(map(str, keys))}")
-    starts = boundary.nonzero().squeeze(-1)
-    ends = torch.cat([starts[1:] - 1, torch.tensor([n - 1])])
-    ep = torch.cumsum(boundary.long(), 0) - 1
-    return starts[ep], ends[ep]
+        return _bounds(boundary)
+    raise KeyError(f"WindowSampler: the storage has no episode ids ({candidates}) nor done flags "
+                   f"({end_key!r}); its keys: {sorted(map(str, keys))}")
 
 
 class WindowSampler(Sampler):

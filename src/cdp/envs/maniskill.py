@@ -198,10 +198,11 @@ class ManiSkillEnv(EnvBase):
 
     def _observe(self, raw, info=None) -> TensorDict:
         base = self._env
-        qpos = torch.cat([a.robot.get_qpos() for a in self._agents], -1).float()
+        joints = [a.robot.get_qpos() for a in self._agents]
+        qpos = torch.cat(joints, -1).float()
         arms = []
-        for a in self._agents:
-            arms += [a.robot.get_qpos(), a.tcp.pose.raw_pose, a.robot.pose.raw_pose]
+        for a, q in zip(self._agents, joints):
+            arms += [q, a.tcp.pose.raw_pose, a.robot.pose.raw_pose]
         out = {"expert_state": torch.cat(arms + _objects(base), -1).double()}
         if self.obs_type == "state":
             out["observation"] = raw.float()
