@@ -14,3 +14,15 @@ torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 def small_config():
     return CDPConfig(history=8, n_valid=4, n_redundant=2, chunk=4, d_model=32, n_layers=2, n_heads=4,
                      cyclic_period=16, dropout=0.0, num_inference_steps=5)
+
+
+@pytest.fixture(scope="session")
+def reach_data(tmp_path_factory):
+    """Two expert episodes of MetaWorld reach as a dataset folder, shared read-only by the tests
+    (a load maps it copy-on-write: a test that changes frames changes its own copy)."""
+    from cdp.cli import main as cli
+
+    out = tmp_path_factory.mktemp("data") / "reach"
+    assert cli(["collect", "--env", "metaworld/reach", "--obs", "state", "--episodes", "2", "--max-steps", "60",
+                "--out", str(out), "--quiet"]) == 0
+    return out

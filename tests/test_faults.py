@@ -25,12 +25,9 @@ TINY = [*_TINY, "dropout=0.1"]  # dropout on: the seed must fix it too
 CFG = CDPConfig(history=8, n_valid=4, n_redundant=0, chunk=4, d_model=32, n_layers=1, cyclic_period=16)
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("faults") / "reach"
-    assert cli(["collect", "--env", "metaworld/reach", "--obs", "state", "--episodes", "2", "--max-steps", "60",
-                "--out", str(out), "--quiet"]) == 0
-    return out
+@pytest.fixture
+def data(reach_data):
+    return reach_data
 
 
 def one_line_error(capsys, argv, *needles):

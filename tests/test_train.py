@@ -17,14 +17,6 @@ from cdp.train import Trainer, TrainConfig
 from helpers import TINY  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def reach_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("data") / "reach"
-    assert cli(["collect", "--env", "metaworld/reach", "--obs", "state", "--episodes", "2", "--max-steps", "60",
-                "--out", str(out), "--quiet"]) == 0
-    return out
-
-
 def test_collect_train_checkpoint_eval_through_the_cli(reach_data, tmp_path, capsys):
     run = tmp_path / "run"
     assert cli(["train", "--env", "metaworld/reach", "--obs", "state", "--data", str(reach_data), "--out", str(run),
