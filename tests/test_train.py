@@ -71,7 +71,7 @@ def test_resume_gives_the_losses_of_an_uninterrupted_run(reach_data, tmp_path):
 @pytest.mark.slow
 def test_two_processes_under_torchrun_end_with_identical_weights(reach_data, tmp_path):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-           "-m", "cdp.train", "--env", "metaworld/reach", "--data", str(reach_data), "--out", str(tmp_path / "ddp"),
+           "-m", "cdp", "train", "--env", "metaworld/reach", "--data", str(reach_data), "--out", str(tmp_path / "ddp"),
            "--steps", "3", "--eval-episodes", "0", "--quiet", "--logger", "none", "--set", *TINY]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)

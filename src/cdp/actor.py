@@ -84,7 +84,11 @@ class CDPActor(TensorDictModuleBase):
         policy: the policy.
         use_cache: keep the history's per-layer K/V in ``("cdp", "kv_cache")``
             (the paper's cache sharing). ``False`` recomputes the history at
-            every denoising step; both give the same actions.
+            every denoising step; both give the same actions when the
+            policy's mask keeps history rows in their chunk (CTA). The
+            default, ``None``, caches exactly then, and recomputes for a mask
+            whose cache would go stale (``temporal_mask="causal"``);
+            ``True`` with such a mask caches anyway, as an approximation.
         cache_dtype: dtype of the stored cache (``torch.bfloat16`` halves
             its memory per collected frame, at the cost of exactness).
         check_finite: refuse a NaN or infinite observation with an error that
@@ -97,6 +101,10 @@ class CDPActor(TensorDictModuleBase):
     [L/c, T_mem, D] each history chunk's observation tokens; ``kv_cache``
     [layers, 2, H, L, d_head]; ``action_queue`` [n_valid, A], the current
     chunk (entries ``step % n_valid`` onwards not executed yet); ``step`` [1].
+
+    Deterministic actions: under ``set_exploration_type(DETERMINISTIC)``
+    each AR step starts from zero noise (see
+    :func:`cdp.modules.diffusion.initial_noise`); ``RANDOM``, or no mode, samples.
 
     Example:
         >>> import torch
@@ -116,9 +124,11 @@ class CDPActor(TensorDictModuleBase):
         (torch.Size([3]), tensor([1]))
     """
 
-    def __init__(self, policy: CausalDiffusionPolicy, use_cache: bool = True, cache_dtype: torch.dtype | None = None,
-                 check_finite: bool = True):
+    def __init__(self, policy: CausalDiffusionPolicy, use_cache: bool | None = None,
+                 cache_dtype: torch.dtype | None = None, check_finite: bool = True):
         super().__init__()
+        if use_cache is None:
+            use_cache = policy.sampler.transformer.cache_exact
         self.policy = policy
         self.use_cache = use_cache
         self.check_finite = check_finite

@@ -44,6 +44,8 @@ def check_types(config, owner: str) -> None:
             raise ValueError(f"{owner}.{field.name}: {bad}, got {value!r}")
 
 _PREDICTION_TYPES = ("sample", "epsilon")
+_CONDITIONINGS = ("vaca", "film")
+_TEMPORAL_MASKS = ("cta", "causal")
 
 
 @dataclass
@@ -67,6 +69,12 @@ class CDPConfig:
         prediction_type: ``"sample"`` (x0, the paper's objective) or
             ``"epsilon"``.
         clip_sample: clip the predicted clean sample to [-1, 1] while sampling.
+        conditioning: how each block reads the observation: ``"vaca"`` (the
+            paper's visual-action cross-attention) or ``"film"`` (feature-wise
+            modulation, as DP3 and LeRobot's Diffusion Policy).
+        temporal_mask: ``"cta"`` (the paper's chunk-local history attention,
+            whose cache is exact) or ``"causal"`` (a full causal mask over
+            the history, the variant CTA improves on; its cache is not exact).
 
     Example:
         >>> from cdp import CDPConfig
@@ -95,6 +103,8 @@ class CDPConfig:
     num_inference_steps: int = 10
     prediction_type: str = "sample"
     clip_sample: bool = True
+    conditioning: str = "vaca"
+    temporal_mask: str = "cta"
 
     def __post_init__(self):
         def fail(name, rule):
@@ -128,6 +138,10 @@ class CDPConfig:
                  f"must be <= num_train_timesteps ({self.num_train_timesteps})")
         if self.prediction_type not in _PREDICTION_TYPES:
             fail("prediction_type", f"must be one of {_PREDICTION_TYPES}")
+        if self.conditioning not in _CONDITIONINGS:
+            fail("conditioning", f"must be one of {_CONDITIONINGS}")
+        if self.temporal_mask not in _TEMPORAL_MASKS:
+            fail("temporal_mask", f"must be one of {_TEMPORAL_MASKS}")
 
     @property
     def horizon(self) -> int:

@@ -19,7 +19,7 @@ def _noise_transforms(obs: str, noise: float):
 
 @torch.no_grad()
 def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_steps: int = 200, seed: int = 100_000,
-             n_envs: int = 1, noise: float = 0.0, use_cache: bool = True, progress: bool = False,
+             n_envs: int = 1, noise: float = 0.0, use_cache: bool | None = None, progress: bool = False,
              env_kwargs: dict | None = None, return_frames: bool = False) -> dict:
     """Success rate, mean return, mean best-step reward and mean length of ``policy`` on ``episodes`` episodes.
 

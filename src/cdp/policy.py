@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -20,8 +21,9 @@ from .normalizer import Normalizer
 __all__ = ["CausalDiffusionPolicy", "observation_shapes"]
 
 CHECKPOINT_FORMAT = "cdp.CausalDiffusionPolicy"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: the blocks are TensorDictSequentials (cta, conditioning, mlp); 1 is read too
 ACTION = "action"
+ACTION_CHUNK = "action_chunk"
 # Keys an env may carry that are not observations for the policy.
 _NOT_OBSERVATIONS = {"is_init", "step_count", "success", "done", "terminated", "truncated", "reward",
                      "expert_state"}  # privileged state for scripted experts, never a policy input
@@ -40,12 +42,20 @@ def observation_shapes(observation_spec: Composite, obs_frames: int, keys=None) 
             top = key[0] if isinstance(key, tuple) else key
             leaf = key[-1] if isinstance(key, tuple) else key
             dtype = observation_spec[key].dtype
-            if top == "cdp" or leaf in _NOT_OBSERVATIONS:
+            # Transforms add float leaves that are not observations: RewardSum's "episode_reward", and the like.
+            if top == "cdp" or leaf in _NOT_OBSERVATIONS or "reward" in leaf:
                 continue
             if dtype.is_floating_point or dtype == torch.uint8:
                 keys.append(key)
         if not keys:
             raise ValueError(f"the observation spec has no float or uint8 observation: {list(observation_spec.keys(True, True))}")
+        stacked = [k for k in keys if len(observation_spec[k].shape) - batch >= 2
+                   and observation_spec[k].shape[batch] == obs_frames]
+        if stacked and len(stacked) < len(keys):
+            others = {k: list(observation_spec[k].shape[batch:]) for k in keys if k not in stacked}
+            raise ValueError(f"cannot tell the observation keys: {stacked} have obs_frames={obs_frames} stacked "
+                             f"frames, {others} do not (a key a transform added, or one not frame-stacked); "
+                             f"pass obs_keys=[...] to from_specs to say which the policy reads")
     shapes = {}
     for key in keys:
         if key not in observation_spec.keys(True, True):
@@ -56,7 +66,8 @@ def observation_shapes(observation_spec: Composite, obs_frames: int, keys=None) 
             raise ValueError(
                 f"observation {key!r} has shape {list(shape)}: the policy needs a leading frame dim of "
                 f"obs_frames={obs_frames}, e.g. [{obs_frames}, ...]. Stack frames with "
-                f"cdp.envs.FrameStack(keys, {obs_frames}) (or make_env, which does it)."
+                f"TransformedEnv(env, cdp.envs.FrameStack({{{key!r}: {tuple(shape)}}}, {obs_frames})) "
+                f"(or cdp.envs.make_env, which does it)."
             )
         frame_kind(shape[1:])
         shapes[key] = shape[1:]
@@ -108,6 +119,7 @@ class CausalDiffusionPolicy(TensorDictSequential):
         self.state_keys = [k for k, s in self.obs_shapes.items() if len(s) == 1]
         dims = {ACTION: action_dim, **{k: self.obs_shapes[k][0] for k in self.state_keys}}
         self.normalizer = Normalizer([ACTION, *self.state_keys], dims)
+        self.out_keys = [*self.out_keys, ACTION_CHUNK]  # written by forward, after the sampler
 
     # -- parts ---------------------------------------------------------------
     @property
@@ -224,7 +236,7 @@ class CausalDiffusionPolicy(TensorDictSequential):
         targets = work.get(("cdp", "targets"))
         tensordict.set(("cdp", "obs_tokens"), work.get(("cdp", "obs_tokens")))
         tensordict.set(("cdp", "targets"), targets)
-        tensordict.set("action_chunk", self.normalizer.unnormalize(ACTION, targets[..., : self.config.n_valid, :]))
+        tensordict.set(ACTION_CHUNK, self.normalizer.unnormalize(ACTION, targets[..., : self.config.n_valid, :]))
         return tensordict
 
     # -- training ------------------------------------------------------------
@@ -307,8 +319,11 @@ class CausalDiffusionPolicy(TensorDictSequential):
             kwargs["shapes"] = {tuple(k) if isinstance(k, list) else k: tuple(s) for k, s in kwargs["shapes"]}
             encoder = {c.__name__: c for c in ENCODERS.values()}[recipe["class"]](**kwargs)
         policy = cls(encoder, payload["action_dim"], saved, shapes)
-        _check_state_dict(policy, payload["state_dict"], source)
-        policy.load_state_dict(payload["state_dict"])
+        state = payload["state_dict"]
+        if payload.get("version", 1) == 1 and isinstance(state, dict):
+            state = _upgrade_v1(state)
+        _check_state_dict(policy, state, source)
+        policy.load_state_dict(state)
         return policy
 
     @classmethod
@@ -344,6 +359,20 @@ def _check_action_spec(spec, observation_spec) -> int:
         bad = (low > high).reshape(-1, vec[0]).any(0).nonzero().reshape(-1).tolist()
         raise ValueError(f"action spec: low > high in action dim(s) {bad}")
     return int(vec[0])
+
+
+_V1_BLOCK_PARTS = {"ln_cta": "cta.module.ln", "cta": "cta.module", "ln_vaca": "conditioning.module.ln",
+                   "vaca": "conditioning.module", "ln_mlp": "mlp.module.ln", "mlp": "mlp.module.net"}
+
+
+def _upgrade_v1(state: dict) -> dict:
+    """Version-1 weights (plain ``nn.Module`` blocks) under the names of the TensorDictModule blocks."""
+    pattern = re.compile(r"(.*\.blocks\.\d+)\.(ln_cta|cta|ln_vaca|vaca|ln_mlp|mlp)\.(.*)")
+    out = {}
+    for key, value in state.items():
+        m = pattern.fullmatch(key)
+        out[f"{m[1]}.module.{_V1_BLOCK_PARTS[m[2]]}.{m[3]}" if m else key] = value
+    return out
 
 
 def _check_state_dict(module: nn.Module, state: dict, source: str) -> None:

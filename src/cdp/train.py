@@ -505,17 +505,3 @@ def make_logger(kind: str, out: Path, name: str = "cdp"):
         # Rollout videos are kept as tensors (.pt): get_logger's MP4 would need torchcodec.
         return CSVLogger(exp_name=name, log_dir=str(out), video_format="pt")
     return get_logger(kind, logger_name=str(out), experiment_name=name)
-
-
-def main(argv=None):
-    """``python -m cdp.train`` (and torchrun) take the arguments of ``cdp train``."""
-    from .cli import main as cli_main
-
-    import sys
-
-    argv = list(sys.argv[1:] if argv is None else argv)
-    return cli_main(["train", *argv])
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,17 +1,29 @@
 """The building blocks of a Causal Diffusion Policy, each usable on its own."""
-from .diffusion import DiffusionSampler, NoiseSchedule
+from .diffusion import DiffusionSampler, NoiseSchedule, initial_noise
 from .encoders import ImageEncoder, PointCloudEncoder, StateEncoder, frame_kind
 from .transformer import (
+    CONDITIONING_KEYS,
+    CTA_KEYS,
+    MASK_KEYS,
+    MLP_KEYS,
+    ActionMLP,
     CausalActionBlock,
     CausalActionTransformer,
     CausalTemporalAttention,
+    CTAMask,
+    FiLMConditioning,
+    FullCausalMask,
     Mish,
     VisualActionCrossAttention,
     cta_mask,
+    full_causal_mask,
+    run_module,
 )
 
 __all__ = [
     "StateEncoder", "ImageEncoder", "PointCloudEncoder", "frame_kind",
-    "CausalTemporalAttention", "VisualActionCrossAttention", "CausalActionBlock",
-    "CausalActionTransformer", "Mish", "cta_mask", "DiffusionSampler", "NoiseSchedule",
+    "CausalTemporalAttention", "VisualActionCrossAttention", "FiLMConditioning", "ActionMLP", "CausalActionBlock",
+    "CTAMask", "FullCausalMask", "cta_mask", "full_causal_mask", "CTA_KEYS", "CONDITIONING_KEYS", "MLP_KEYS",
+    "MASK_KEYS", "run_module", "CausalActionTransformer", "Mish", "DiffusionSampler", "NoiseSchedule",
+    "initial_noise",
 ]

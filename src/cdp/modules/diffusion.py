@@ -20,9 +20,36 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from .transformer import CausalActionTransformer, cta_mask
+from torchrl.envs.utils import ExplorationType, exploration_type
 
-__all__ = ["NoiseSchedule", "DiffusionSampler"]
+from .transformer import CausalActionTransformer
+
+__all__ = ["NoiseSchedule", "DiffusionSampler", "initial_noise"]
+
+_DETERMINISTIC = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN, ExplorationType.MEDIAN)
+
+
+def initial_noise(shape, like: torch.Tensor, generator=None) -> torch.Tensor:
+    """The noise the targets start from: N(0, I), or zeros in TorchRL's deterministic modes.
+
+    DDIM with ``eta = 0`` is a deterministic map from the initial noise to
+    the actions, so fixing the noise fixes the actions. Zero is the mean
+    (and mode) of the prior, which is what TorchRL's ``DETERMINISTIC``,
+    ``MODE`` and ``MEAN`` ask a stochastic policy for; unlike a seeded
+    draw it needs no generator state, is the same on every device and
+    batch size, and does not consume the global RNG. ``RANDOM`` (and no
+    mode set, as in a collector) samples.
+
+    Example:
+        >>> import torch
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+        ...     initial_noise((1, 2), torch.ones(1)).abs().sum().item()
+        0.0
+    """
+    if exploration_type() in _DETERMINISTIC:
+        return torch.zeros(shape, device=like.device, dtype=like.dtype)
+    return torch.randn(shape, device=like.device, dtype=like.dtype, generator=generator)
 
 
 def _squaredcos_betas(n: int, max_beta: float = 0.999) -> torch.Tensor:
@@ -129,11 +156,11 @@ class DiffusionSampler(TensorDictModuleBase):
                ("cdp", "chunk_obs"), ("cdp", "step")]
     out_keys = [("cdp", "targets")]
 
-    def __init__(self, action_dim: int, config):
+    def __init__(self, action_dim: int, config, transformer: CausalActionTransformer | None = None):
         super().__init__()
         self.config = config
         self.action_dim = action_dim
-        self.transformer = CausalActionTransformer(action_dim, config)
+        self.transformer = CausalActionTransformer(action_dim, config) if transformer is None else transformer
         self.schedule = NoiseSchedule(config.num_train_timesteps, config.num_inference_steps,
                                       config.prediction_type, config.clip_sample)
         self._compiled = None
@@ -233,53 +260,57 @@ class DiffusionSampler(TensorDictModuleBase):
         cache. ``kv`` is the K/V of all L slots, for the next AR step (None
         when uncached). The targets' VACA memory K/V and the masks are
         computed once per call, not per step.
+
+        Without ``noise``, the initial noise is drawn from N(0, I), or is zero
+        under ``set_exploration_type(DETERMINISTIC)`` (see :func:`initial_noise`).
         """
         cfg = self.config
         B = obs_tokens.shape[0]
         L = history_mask.shape[1]
         if noise is None:
-            noise = torch.randn(B, cfg.horizon, self.action_dim, device=obs_tokens.device,
-                                dtype=obs_tokens.dtype, generator=generator)
+            noise = initial_noise((B, cfg.horizon, self.action_dim), obs_tokens, generator)
         x = noise
         kv = past_kv
         n_new = L if past_kv is None else L - past_kv.shape[-2]
         if n_new % cfg.chunk:
             raise ValueError(f"past_kv: the uncached history ({n_new} slots) must be whole chunks of {cfg.chunk}")
         denoise, settings = (self._denoise, contextlib.nullcontext) if self._compiled is None else self._compiled
+        net = self.transformer
         timesteps = self.schedule.timesteps
         a_t = self.schedule.alphas_cumprod[timesteps]
         a_prev = self.schedule.alphas_prev
-        memory_kv = self.transformer.target_memory_kv(timesteps, obs_tokens)  # (K, layers, 2, B, H, S, d)
+        # memory[i]: each layer's target memory at denoising step i
+        memory = list(zip(*(m.unbind(0) for m in net.target_memories(timesteps, obs_tokens))))
         if past_kv is None:
-            mask = cta_mask(history_mask, cfg.horizon, cfg.chunk)
+            mask = net.attention_mask(history_mask, history, noise)
         else:
-            first_mask = cta_mask(history_mask, cfg.horizon, cfg.chunk, L - n_new)
-            mask = cta_mask(history_mask, cfg.horizon, cfg.chunk, L)
+            first_mask = net.attention_mask(history_mask, history[:, L - n_new:], noise)
+            mask = net.attention_mask(history_mask, history[:, :0], noise)
         empty_hist = history[:, :0]
         empty_obs = history_obs_tokens[:, :0]
         with settings():
             for i in range(len(timesteps)):
                 if past_kv is None:
                     x, _ = denoise(x, a_t[i], a_prev[i], obs_tokens, history, history_mask, history_obs_tokens,
-                                   step, None, memory_kv[i], mask, False)
+                                   step, None, memory[i], mask, False)
                 elif i == 0:
                     x, new = denoise(x, a_t[i], a_prev[i], obs_tokens, history[:, L - n_new:], history_mask,
-                                     history_obs_tokens[:, (L - n_new) // cfg.chunk:], step, past_kv, memory_kv[i],
+                                     history_obs_tokens[:, (L - n_new) // cfg.chunk:], step, past_kv, memory[i],
                                      first_mask, True)
                     kv = torch.cat([past_kv, new], dim=-2)                    # (B, layers, 2, H, L, d)
                 else:
                     x, _ = denoise(x, a_t[i], a_prev[i], obs_tokens, empty_hist, history_mask, empty_obs, step, kv,
-                                   memory_kv[i], mask, False)
+                                   memory[i], mask, False)
         if past_kv is None:
             kv = None
         return x, kv
 
     def _denoise(self, x, a_t, a_prev, obs_tokens, history, history_mask, history_obs_tokens, step, past_kv,
-                 memory_kv, mask, need_kv):
+                 memory, mask, need_kv):
         """One denoising step: the transformer's prediction, then the DDIM update. The unit that gets compiled."""
-        # No timestep: the targets' memory K/V already carry it.
+        # No timestep: the targets' memory already carries it.
         pred, kv = self.transformer(x, None, obs_tokens, history, history_mask, history_obs_tokens, step,
-                                    past_kv=past_kv, target_memory_kv=memory_kv, mask=mask, need_kv=need_kv)
+                                    past_kv=past_kv, target_memory=memory, mask=mask, need_kv=need_kv)
         return self.schedule.step_between(pred, a_t, a_prev, x), kv
 
     def empty_history(self, batch: int, n_tokens: int, device=None, dtype=torch.float32):

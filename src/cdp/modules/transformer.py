@@ -1,11 +1,33 @@
-"""The causal action transformer: CTA, VACA, the block, and the stack.
+"""The causal action transformer, composed of TensorDictModules: CTA, VACA, the MLP, the block, the stack.
 
-Read side by side with the paper's section 3. The sequence is
-``[history (L), targets (M)]``; each block is
+Read side by side with the paper's section 3. The action tokens are the
+history (executed actions) and the targets (the actions being denoised).
+Each block is a ``TensorDictSequential`` of three pre-norm residual parts
+that read and write named tensors:
 
-    x = x + CTA(LN(x))      # history chunks see themselves, targets see all
-    x = x + VACA(LN(x))     # cross-attention to [t_emb, obs tokens]
-    x = x + MLP(LN(x))
+    "cta"          history, targets, mask, past_k, past_v -> history, targets, k, v
+    "conditioning" history, targets, history_memory, target_memory -> history, targets
+    "mlp"          history, targets -> history, targets
+
+and the stack runs a mask module (history_mask, history, targets -> mask)
+once, then the blocks in turn. The keys of one layer:
+
+    "history"         (B, n_hist, D)          the history tokens computed here (the uncached ones)
+    "targets"         (B, M, D)               the target tokens
+    "history_mask"    (B, L)                  which of all L history slots hold an action
+    "mask"            (B, n_hist + M, L + M)  who may attend to whom (True = may), see cta_mask
+    "past_k", "past_v" (B, H, n_cached, d)    this layer's cached history keys / values
+    "k", "v"          (B, H, n_hist, d)       the computed history's keys / values, for the cache
+    "history_memory"  (B * n_hist / c, S, D)  each history chunk's memory [t_emb(0), its obs tokens]
+    "target_memory"   (B, S, D)               the targets' memory [t_emb(t), the obs tokens]
+
+A part is replaced by any TensorDictModule with the same keys: FiLM in
+place of VACA (``FiLMConditioning``, as DP3 and LeRobot condition), a full
+causal mask in place of CTA's (``FullCausalMask``), or your own. The config
+picks the built-in ones (``CDPConfig.conditioning``, ``.temporal_mask``).
+Sampling and training run the parts on plain tensors with
+:func:`run_module`, which does what ``module(tensordict)`` does, so a
+swapped part is what the compiled denoising step runs.
 
 The blocks are pre-norm (as the official code) rather than the paper's
 post-norm: pre-norm trains deep stacks without warm-up tricks.
@@ -14,23 +36,89 @@ Why the cache is exact: a history token attends only to its own chunk in
 CTA, and in VACA to its own chunk's observation with the timestep fixed at
 0. So its features at every layer depend on its chunk alone, and its K/V
 can be computed once and reused by every later denoising step and AR step.
+A mask whose history rows reach outside their chunk (``FullCausalMask``)
+breaks this: its cached K/V were computed with keys that have since left
+the window, so a cached actor only approximates the uncached one; the mask
+module says so with ``cache_exact``.
 """
 from __future__ import annotations
 
+import collections
 import math
 
 import torch
 import torch.nn.functional as F
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
 __all__ = [
     "cta_mask",
+    "full_causal_mask",
+    "CTAMask",
+    "FullCausalMask",
     "CausalTemporalAttention",
     "VisualActionCrossAttention",
+    "FiLMConditioning",
+    "ActionMLP",
     "CausalActionBlock",
     "Mish",
     "CausalActionTransformer",
+    "run_module",
+    "CTA_KEYS",
+    "CONDITIONING_KEYS",
+    "MLP_KEYS",
+    "MASK_KEYS",
 ]
+
+HISTORY, TARGETS, HISTORY_MASK, MASK = "history", "targets", "history_mask", "mask"
+PAST_K, PAST_V, K, V = "past_k", "past_v", "k", "v"
+HISTORY_MEMORY, TARGET_MEMORY = "history_memory", "target_memory"
+
+# (in_keys, out_keys) of each part; a replacement reads and writes the same.
+CTA_KEYS = ([HISTORY, TARGETS, MASK, PAST_K, PAST_V], [HISTORY, TARGETS, K, V])
+CONDITIONING_KEYS = ([HISTORY, TARGETS, HISTORY_MEMORY, TARGET_MEMORY], [HISTORY, TARGETS])
+MLP_KEYS = ([HISTORY, TARGETS], [HISTORY, TARGETS])
+MASK_KEYS = ([HISTORY_MASK, HISTORY, TARGETS], [MASK])
+# What the stack gives each block, and what it reads back.
+_BLOCK_INPUTS = {HISTORY, TARGETS, HISTORY_MASK, MASK, PAST_K, PAST_V, HISTORY_MEMORY, TARGET_MEMORY}
+_BLOCK_OUTPUTS = {HISTORY, TARGETS, K, V}
+
+
+def run_module(module: TensorDictModuleBase, env: dict) -> dict:
+    """Run a TensorDictModule (or a TensorDictSequential of them) on a dict of tensors, in place.
+
+    What ``module(TensorDict(env, []))`` does, without building a
+    TensorDict: at batch 1 a tensordict's bookkeeping costs as much as a
+    small layer, and ``torch.compile`` traces a dict away. Any other
+    ``TensorDictModuleBase`` runs on a TensorDict made from ``env``.
+
+    Example:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> double = TensorDictModule(lambda x: 2 * x, in_keys=["x"], out_keys=["y"])
+        >>> run_module(double, {"x": torch.ones(2)})["y"]
+        tensor([2., 2.])
+    """
+    if isinstance(module, TensorDictSequential):
+        parts = module.module.values() if isinstance(module.module, nn.ModuleDict) else module.module
+        for part in parts:
+            run_module(part, env)
+        return env
+    if type(module) is TensorDictModule:
+        missing = [k for k in module.in_keys if k not in env]
+        if missing:
+            raise KeyError(f"{type(module.module).__name__} reads {missing}, which no earlier part wrote "
+                           f"(available: {sorted(map(str, env))})")
+        if module._kwargs is not None:
+            out = module.module(**{kw: env[k] for kw, k in zip(module._kwargs, module.in_keys)})
+        else:
+            out = module.module(*(env[k] for k in module.in_keys))
+        env.update(zip(module.out_keys, out if isinstance(out, tuple) else (out,)))
+        return env
+    td = module(TensorDict(env, batch_size=[]))
+    env.update({k: td.get(k) for k in module.out_keys})
+    return env
 
 
 def cta_mask(history_mask: torch.Tensor, n_targets: int, chunk: int, n_cached: int = 0) -> torch.Tensor:
@@ -82,6 +170,78 @@ def cta_mask(history_mask: torch.Tensor, n_targets: int, chunk: int, n_cached: i
     return torch.cat([top, bottom], dim=1)                                      # (B, Lq+M, L+M)
 
 
+def full_causal_mask(history_mask: torch.Tensor, n_targets: int, n_cached: int = 0) -> torch.Tensor:
+    """A full causal mask over the history, in place of CTA's chunk-local one (``True`` = may attend).
+
+    The same rows and columns as :func:`cta_mask`, but a history query sees
+    every valid history slot up to itself, not only its own chunk. Targets
+    see every valid history slot and every target, as in CTA. The variant
+    the paper's CTA improves on: a history token's features now depend on
+    older tokens, which slide out of the window, so cached K/V go stale.
+
+    Example:
+        >>> import torch
+        >>> full_causal_mask(torch.tensor([[False, True, True]]), n_targets=1).int()[0]
+        tensor([[1, 0, 0, 0],
+                [0, 1, 0, 0],
+                [0, 1, 1, 0],
+                [0, 1, 1, 1]], dtype=torch.int32)
+    """
+    B, L = history_mask.shape
+    device = history_mask.device
+    q_slot = torch.arange(n_cached, L, device=device)                           # (Lq,)
+    k_slot = torch.arange(L, device=device)                                     # (L,)
+    earlier = k_slot[None, :] <= q_slot[:, None]                                # (Lq, L)
+    is_self = q_slot[:, None] == k_slot[None, :]                                # (Lq, L)
+    hist_hist = (earlier & history_mask[:, None, :]) | is_self                  # (B, Lq, L)
+    hist_tgt = torch.zeros(B, L - n_cached, n_targets, dtype=torch.bool, device=device)
+    tgt_hist = history_mask[:, None, :].expand(B, n_targets, L)                 # (B, M, L)
+    tgt_tgt = torch.ones(B, n_targets, n_targets, dtype=torch.bool, device=device)
+    top = torch.cat([hist_hist, hist_tgt], dim=2)                               # (B, Lq, L+M)
+    bottom = torch.cat([tgt_hist, tgt_tgt], dim=2)                              # (B, M, L+M)
+    return torch.cat([top, bottom], dim=1)                                      # (B, Lq+M, L+M)
+
+
+class CTAMask(nn.Module):
+    """The CTA mask as a module (keys :data:`MASK_KEYS`): rows for the computed history, then the targets.
+
+    Only the shapes of ``history`` and ``targets`` are read (how many
+    history slots are computed here, how many targets), so the sampler can
+    pass the actions themselves.
+
+    Example:
+        >>> import torch
+        >>> CTAMask(chunk=2)(torch.ones(1, 4, dtype=torch.bool), torch.zeros(1, 2, 8), torch.zeros(1, 3, 8)).shape
+        torch.Size([1, 5, 7])
+    """
+
+    cache_exact = True  # a history row stays inside its chunk
+
+    def __init__(self, chunk: int):
+        super().__init__()
+        self.chunk = chunk
+
+    def forward(self, history_mask, history, targets):
+        n_cached = history_mask.shape[1] - history.shape[1]
+        return cta_mask(history_mask, targets.shape[1], self.chunk, n_cached)   # (B, n_hist + M, L + M)
+
+
+class FullCausalMask(nn.Module):
+    """:func:`full_causal_mask` as a module, with the keys of :class:`CTAMask`; its cache is not exact.
+
+    Example:
+        >>> import torch
+        >>> FullCausalMask()(torch.ones(1, 4, dtype=torch.bool), torch.zeros(1, 4, 8), torch.zeros(1, 2, 8)).shape
+        torch.Size([1, 6, 6])
+    """
+
+    cache_exact = False  # history rows reach back past their chunk, to tokens that leave the window
+
+    def forward(self, history_mask, history, targets):
+        n_cached = history_mask.shape[1] - history.shape[1]
+        return full_causal_mask(history_mask, targets.shape[1], n_cached)      # (B, n_hist + M, L + M)
+
+
 def _attention(q, k, v, mask=None, dropout_p=0.0):
     """Scaled dot-product attention, (N, H, T, d) queries against (N, H, S, d) keys and values.
 
@@ -98,86 +258,171 @@ def _attention(q, k, v, mask=None, dropout_p=0.0):
 
 
 class CausalTemporalAttention(nn.Module):
-    """Self-attention over actions with the CTA mask and a K/V cache.
+    """CTA: pre-norm self-attention over ``[history, targets]`` under the mask, with this layer's K/V cache.
 
-    The queries' own keys come after ``past_kv`` (the cached history), so the
-    key order is ``[cached history, uncached history, targets]``: the order
-    of the mask's columns.
+    Keys :data:`CTA_KEYS`. The queries' own keys come after the cached
+    history (``past_k``, ``past_v``), so the key order is ``[cached history,
+    computed history, targets]``: the order of the mask's columns. Returns
+    the updated tokens and the computed history's K/V, which the cache keeps.
 
     Example:
         >>> import torch
         >>> cta = CausalTemporalAttention(d_model=32, n_heads=4)
-        >>> x = torch.randn(2, 6, 32)
+        >>> history, targets = torch.randn(2, 4, 32), torch.randn(2, 2, 32)
         >>> mask = cta_mask(torch.ones(2, 4, dtype=torch.bool), n_targets=2, chunk=2)
-        >>> y, k, v = cta(x, mask)
-        >>> y.shape, k.shape
-        (torch.Size([2, 6, 32]), torch.Size([2, 4, 6, 8]))
+        >>> empty = torch.zeros(2, 4, 0, 8)
+        >>> h, t, k, v = cta(history, targets, mask, empty, empty)
+        >>> h.shape, t.shape, k.shape
+        (torch.Size([2, 4, 32]), torch.Size([2, 2, 32]), torch.Size([2, 4, 4, 8]))
     """
 
     def __init__(self, d_model: int, n_heads: int, dropout: float = 0.0):
         super().__init__()
         self.n_heads = n_heads
+        self.ln = nn.LayerNorm(d_model)
         self.qkv = nn.Linear(d_model, 3 * d_model)
         self.proj = nn.Linear(d_model, d_model)
         self.dropout = dropout
+        self.drop = nn.Dropout(dropout)
 
-    def forward(self, x, mask, past_kv=None):
-        """x: (B, T, D); mask: (B, T, S+T); past_kv: (k, v), each (B, H, S, d).
-
-        Returns the output (B, T, D) and the queries' own k and v, each
-        (B, H, T, d): three tensors, so a ``TensorDictModule`` can name them.
-        """
+    def forward(self, history, targets, mask, past_k, past_v):
+        n_hist = history.shape[1]
+        x = torch.cat([history, targets], dim=1) if n_hist else targets       # (B, T, D)
         B, T, D = x.shape
         H = self.n_heads
-        q, k, v = self.qkv(x).split(D, dim=2)                                 # (B, T, D) x3
+        q, k, v = self.qkv(self.ln(x)).split(D, dim=2)                        # (B, T, D) x3
         q = q.view(B, T, H, D // H).transpose(1, 2)                           # (B, H, T, d)
         k = k.view(B, T, H, D // H).transpose(1, 2)                           # (B, H, T, d)
         v = v.view(B, T, H, D // H).transpose(1, 2)                           # (B, H, T, d)
-        k_all, v_all = k, v
-        if past_kv is not None:
-            k_all = torch.cat([past_kv[0], k], dim=2)                         # (B, H, S+T, d)
-            v_all = torch.cat([past_kv[1], v], dim=2)                         # (B, H, S+T, d)
+        k_all = torch.cat([past_k, k], dim=2) if past_k.shape[2] else k       # (B, H, S+T, d)
+        v_all = torch.cat([past_v, v], dim=2) if past_v.shape[2] else v       # (B, H, S+T, d)
         p = self.dropout if self.training else 0.0
         y = _attention(q, k_all, v_all, mask[:, None], p)                      # (B, H, T, d)
-        y = y.transpose(1, 2).reshape(B, T, D)                                # (B, T, D)
-        return self.proj(y), k, v
+        x = x + self.drop(self.proj(y.transpose(1, 2).reshape(B, T, D)))      # (B, T, D)
+        return x[:, :n_hist], x[:, n_hist:], k[:, :, :n_hist], v[:, :, :n_hist]
 
 
 class VisualActionCrossAttention(nn.Module):
-    """Cross-attention from action tokens to the memory ``[t_emb, obs tokens]``.
+    """VACA: pre-norm cross-attention from the action tokens to their memory ``[t_emb, obs tokens]``.
+
+    Keys :data:`CONDITIONING_KEYS`. The targets attend to the current
+    observation's memory; each history chunk to its own chunk's memory
+    (timestep 0), which keeps its features, and so its cache, its own.
+    ``target_memory`` may also be the memory's :meth:`project_memory`.
 
     Example:
         >>> import torch
         >>> vaca = VisualActionCrossAttention(d_model=32, n_heads=4)
-        >>> vaca(torch.randn(3, 5, 32), torch.randn(3, 3, 32)).shape
-        torch.Size([3, 5, 32])
+        >>> history, targets = torch.randn(3, 4, 32), torch.randn(3, 5, 32)
+        >>> h, t = vaca(history, targets, torch.randn(3 * 2, 3, 32), torch.randn(3, 3, 32))  # 2 chunks of 2
+        >>> h.shape, t.shape
+        (torch.Size([3, 4, 32]), torch.Size([3, 5, 32]))
     """
 
     def __init__(self, d_model: int, n_heads: int, dropout: float = 0.0):
         super().__init__()
         self.n_heads = n_heads
+        self.ln = nn.LayerNorm(d_model)
         self.q = nn.Linear(d_model, d_model)
         self.kv = nn.Linear(d_model, 2 * d_model)
         self.proj = nn.Linear(d_model, d_model)
         self.dropout = dropout
+        self.drop = nn.Dropout(dropout)
 
-    def project(self, memory):
-        """Keys and values of a memory: (N, S, D) -> (k, v), each (N, H, S, d)."""
+    def project_memory(self, memory):
+        """A memory's keys and values: (N, S, D) -> (N, 2, H, S, d).
+
+        The sampler calls it once per AR step on the targets' memories of
+        every denoising step and hands the result to :meth:`forward` as
+        ``target_memory``, instead of projecting the same tokens at each of
+        the K steps (a tenth of the linear layers of an AR step at batch 1).
+        """
         N, S, D = memory.shape
         H = self.n_heads
-        k, v = self.kv(memory).split(D, dim=2)                                # (N, S, D) x2
-        return (k.view(N, S, H, D // H).transpose(1, 2),                      # (N, H, S, d)
-                v.view(N, S, H, D // H).transpose(1, 2))                      # (N, H, S, d)
+        kv = self.kv(memory).view(N, S, 2, H, D // H)                         # (N, S, 2, H, d)
+        return kv.permute(0, 2, 3, 1, 4)                                      # (N, 2, H, S, d)
 
-    def forward(self, x, memory=None, memory_kv=None):
-        """x: (N, T, D) queries; memory (N, S, D), or its projection ``memory_kv``. Returns (N, T, D)."""
+    def attend(self, x, memory):
+        """Cross-attention of (N, T, D) queries to an (N, S, D) memory, or its (N, 2, H, S, d) projection."""
         N, T, D = x.shape
         H = self.n_heads
+        kv = self.project_memory(memory) if memory.dim() == 3 else memory    # (N, 2, H, S, d)
         q = self.q(x).view(N, T, H, D // H).transpose(1, 2)                   # (N, H, T, d)
-        k, v = self.project(memory) if memory_kv is None else memory_kv       # (N, H, S, d) x2
         p = self.dropout if self.training else 0.0
-        y = _attention(q, k, v, dropout_p=p)                                  # (N, H, T, d)
+        y = _attention(q, kv[:, 0], kv[:, 1], dropout_p=p)                    # (N, H, T, d)
         return self.proj(y.transpose(1, 2).reshape(N, T, D))                  # (N, T, D)
+
+    def forward(self, history, targets, history_memory, target_memory):
+        targets = targets + self.drop(self.attend(self.ln(targets), target_memory))  # (B, M, D)
+        B, n_hist, D = history.shape
+        if n_hist:
+            chunks = self.ln(history).reshape(history_memory.shape[0], -1, D)  # (B * n_chunks, c, D)
+            history = history + self.drop(self.attend(chunks, history_memory).reshape(B, n_hist, D))
+        return history, targets
+
+
+class FiLMConditioning(nn.Module):
+    """FiLM in place of VACA (keys :data:`CONDITIONING_KEYS`): the memory scales and shifts the tokens.
+
+    How Diffusion Policy's U-Net, DP3 and LeRobot condition: no attention to
+    the observation, a per-channel affine map computed from it. The memory's
+    timestep token and the mean of its observation tokens give the scale
+    and shift; each history chunk is modulated by its own chunk's memory,
+    so the cache stays exact with FiLM too.
+
+    Example:
+        >>> import torch
+        >>> film = FiLMConditioning(d_model=32)
+        >>> h, t = film(torch.randn(3, 4, 32), torch.randn(3, 5, 32), torch.randn(6, 3, 32), torch.randn(3, 3, 32))
+        >>> h.shape, t.shape
+        (torch.Size([3, 4, 32]), torch.Size([3, 5, 32]))
+    """
+
+    def __init__(self, d_model: int, dropout: float = 0.0):
+        super().__init__()
+        self.ln = nn.LayerNorm(d_model)
+        self.film = nn.Sequential(Mish(), nn.Linear(2 * d_model, 2 * d_model))
+        self.proj = nn.Linear(d_model, d_model)
+        self.drop = nn.Dropout(dropout)
+
+    def modulate(self, x, memory):
+        """(N, T, D) tokens modulated by an (N, S, D) memory: (N, T, D)."""
+        cond = torch.cat([memory[:, 0], memory[:, 1:].mean(dim=1)], dim=-1)   # (N, 2D)
+        scale, shift = self.film(cond)[:, None].chunk(2, dim=-1)              # (N, 1, D) x2
+        return self.proj(F.mish(self.ln(x) * (1 + scale) + shift))           # (N, T, D)
+
+    def forward(self, history, targets, history_memory, target_memory):
+        targets = targets + self.drop(self.modulate(targets, target_memory))  # (B, M, D)
+        B, n_hist, D = history.shape
+        if n_hist:
+            chunks = history.reshape(history_memory.shape[0], -1, D)          # (B * n_chunks, c, D)
+            history = history + self.drop(self.modulate(chunks, history_memory).reshape(B, n_hist, D))
+        return history, targets
+
+
+class ActionMLP(nn.Module):
+    """The block's pre-norm MLP over every action token (keys :data:`MLP_KEYS`).
+
+    Example:
+        >>> import torch
+        >>> h, t = ActionMLP(d_model=32)(torch.randn(2, 4, 32), torch.randn(2, 3, 32))
+        >>> h.shape, t.shape
+        (torch.Size([2, 4, 32]), torch.Size([2, 3, 32]))
+    """
+
+    def __init__(self, d_model: int, mlp_ratio: int = 4, dropout: float = 0.0):
+        super().__init__()
+        self.ln = nn.LayerNorm(d_model)
+        self.net = nn.Sequential(
+            nn.Linear(d_model, mlp_ratio * d_model), Mish(),
+            nn.Linear(mlp_ratio * d_model, d_model), nn.Dropout(dropout),
+        )
+
+    def forward(self, history, targets):
+        n_hist = history.shape[1]
+        x = torch.cat([history, targets], dim=1) if n_hist else targets       # (B, T, D)
+        x = x + self.net(self.ln(x))                                          # (B, T, D)
+        return x[:, :n_hist], x[:, n_hist:]
 
 
 class Mish(nn.Module):
@@ -206,47 +451,57 @@ def _mish_one_exp(x):
     return x * n / (n + 2)
 
 
-class CausalActionBlock(nn.Module):
-    """One block of the paper's Causal Action Generation module: CTA, VACA, MLP."""
+class CausalActionBlock(TensorDictSequential):
+    """One block of the paper's Causal Action Generation module: ``cta``, ``conditioning``, ``mlp``.
 
-    def __init__(self, d_model: int, n_heads: int, mlp_ratio: int = 4, dropout: float = 0.0):
-        super().__init__()
-        self.ln_cta = nn.LayerNorm(d_model)
-        self.cta = CausalTemporalAttention(d_model, n_heads, dropout)
-        self.ln_vaca = nn.LayerNorm(d_model)
-        self.vaca = VisualActionCrossAttention(d_model, n_heads, dropout)
-        self.ln_mlp = nn.LayerNorm(d_model)
-        self.mlp = nn.Sequential(
-            nn.Linear(d_model, mlp_ratio * d_model), Mish(),
-            nn.Linear(mlp_ratio * d_model, d_model), nn.Dropout(dropout),
-        )
-        self.drop = nn.Dropout(dropout)
+    A ``TensorDictSequential`` of three TensorDictModules, each checked to
+    read only keys the stack gives it or an earlier part writes, and the
+    block to write this layer's ``"k"`` and ``"v"``. Replace a part by
+    building a block with another module of the same keys; index a part by
+    name (``block["cta"]``).
 
-    def forward(self, x, n_history, chunk, history_memory, target_memory, mask, past_kv=None):
-        """x: (B, n_history + M, D), the uncached history then the targets.
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from cdp import CDPConfig
+        >>> block = CausalActionBlock.from_config(CDPConfig(history=4, chunk=2, d_model=32))
+        >>> film = TensorDictModule(FiLMConditioning(32), *CONDITIONING_KEYS)
+        >>> film_block = CausalActionBlock(block["cta"], film, block["mlp"])
+        >>> B, empty = 2, torch.zeros(2, 4, 0, 8)
+        >>> td = TensorDict(history=torch.randn(B, 4, 32), targets=torch.randn(B, 6, 32),
+        ...                 mask=cta_mask(torch.ones(B, 4, dtype=torch.bool), 6, 2), past_k=empty, past_v=empty,
+        ...                 history_memory=torch.randn(B * 2, 3, 32), target_memory=torch.randn(B, 3, 32))
+        >>> film_block(td)["k"].shape
+        torch.Size([2, 4, 4, 8])
+    """
 
-        history_memory: (B * n_history / chunk, S, D), one memory per history
-        chunk; target_memory: (B, S, D), or its VACA projection (k, v).
-        Returns x and this layer's (k, v) of the history part, each
-        (B, H, n_history, d).
-        """
-        h, k, v = self.cta(self.ln_cta(x), mask, past_kv)
-        x = x + self.drop(h)
-        x = x + self.drop(self._vaca(self.ln_vaca(x), n_history, chunk, history_memory, target_memory))
-        x = x + self.mlp(self.ln_mlp(x))
-        return x, (k[:, :, :n_history], v[:, :, :n_history])
+    def __init__(self, cta: TensorDictModuleBase, conditioning: TensorDictModuleBase, mlp: TensorDictModuleBase):
+        parts = collections.OrderedDict(cta=cta, conditioning=conditioning, mlp=mlp)
+        available, written = set(_BLOCK_INPUTS), set()
+        for name, part in parts.items():
+            if not isinstance(part, TensorDictModuleBase):
+                raise TypeError(f"CausalActionBlock: {name} must be a TensorDictModule, got {type(part).__name__}")
+            missing = [k for k in part.in_keys if k not in available]
+            if missing:
+                raise ValueError(f"CausalActionBlock: {name} reads {missing}, which the stack does not give "
+                                 f"and no earlier part writes (given: {sorted(_BLOCK_INPUTS)})")
+            available.update(part.out_keys)
+            written.update(part.out_keys)
+        if not {K, V} <= written:
+            raise ValueError(f"CausalActionBlock: no part writes {sorted({K, V} - written)}, the layer's history "
+                             "keys and values that the cache keeps (CTA writes them)")
+        super().__init__(parts)
 
-    def _vaca(self, x, n_history, chunk, history_memory, target_memory):
-        B, T, D = x.shape
-        if isinstance(target_memory, tuple):
-            targets = self.vaca(x[:, n_history:], memory_kv=target_memory)    # (B, M, D)
-        else:
-            targets = self.vaca(x[:, n_history:], target_memory)              # (B, M, D)
-        if n_history == 0:
-            return targets
-        chunks = x[:, :n_history].reshape(-1, chunk, D)                       # (B * n_chunks, c, D)
-        history = self.vaca(chunks, history_memory).reshape(B, n_history, D)  # (B, n_history, D)
-        return torch.cat([history, targets], dim=1)                           # (B, T, D)
+    @classmethod
+    def from_config(cls, config) -> "CausalActionBlock":
+        """The block the config names: CTA, then VACA or FiLM (``config.conditioning``), then the MLP."""
+        D, H, p = config.d_model, config.n_heads, config.dropout
+        conditioning = (VisualActionCrossAttention(D, H, p) if config.conditioning == "vaca"
+                        else FiLMConditioning(D, p))
+        return cls(TensorDictModule(CausalTemporalAttention(D, H, p), *CTA_KEYS),
+                   TensorDictModule(conditioning, *CONDITIONING_KEYS),
+                   TensorDictModule(ActionMLP(D, config.mlp_ratio, p), *MLP_KEYS))
 
 
 class SinusoidalEmbedding(nn.Module):
@@ -274,10 +529,8 @@ def cyclic_sinusoids(period: int, dim: int) -> torch.Tensor:
     phase = torch.arange(dim // 2) // max(1, period // 2)                     # repeats get a shifted phase
     angle = 2 * math.pi * pos * k / period + phase * (math.pi / 4)            # (P, D/2)
     return torch.cat([angle.sin(), angle.cos()], dim=1)                       # (P, D)
-
-
 class CausalActionTransformer(nn.Module):
-    """P causal action blocks over ``[history, targets]`` with a cyclic temporal embedding.
+    """The mask module, then P :class:`CausalActionBlock` over ``[history, targets]``, with a cyclic temporal embedding.
 
     A token at absolute env step ``s`` gets ``E[(s + offset) mod period]``;
     history slot ``i`` of ``L`` sits at step ``step - L + i`` and target ``j``
@@ -286,6 +539,15 @@ class CausalActionTransformer(nn.Module):
     One call serves training, uncached sampling (``past_kv=None``, all the
     history recomputed) and cached sampling (``past_kv`` holds the first
     ``n_cached`` history slots; ``history`` holds only the rest).
+
+    Args:
+        action_dim: A.
+        config: the :class:`~cdp.CDPConfig`; ``conditioning`` and
+            ``temporal_mask`` pick the built-in parts.
+        blocks: ``config.n_layers`` blocks of your own (default: built from
+            the config).
+        mask: a TensorDictModule with the keys :data:`MASK_KEYS` (default:
+            the config's).
 
     Example:
         >>> import torch
@@ -302,7 +564,7 @@ class CausalActionTransformer(nn.Module):
         (torch.Size([2, 6, 3]), torch.Size([2, 2, 2, 4, 8, 8]))
     """
 
-    def __init__(self, action_dim: int, config):
+    def __init__(self, action_dim: int, config, blocks=None, mask=None):
         super().__init__()
         D = config.d_model
         self.config = config
@@ -311,19 +573,32 @@ class CausalActionTransformer(nn.Module):
         self.timestep_embedding = nn.Sequential(
             SinusoidalEmbedding(D), nn.Linear(D, 4 * D), Mish(), nn.Linear(4 * D, D)
         )
-        self.blocks = nn.ModuleList(
-            CausalActionBlock(D, config.n_heads, config.mlp_ratio, config.dropout)
-            for _ in range(config.n_layers)
-        )
         self.ln_out = nn.LayerNorm(D)
         self.action_out = nn.Linear(D, action_dim)
-        self.apply(self._init_weights)
+        self.apply(self._init_weights)  # before the parts: a part you built keeps its own initialisation
+        if blocks is None:
+            blocks = [CausalActionBlock.from_config(config) for _ in range(config.n_layers)]
+            for block in blocks:
+                block.apply(self._init_weights)
+        if len(blocks) != config.n_layers:
+            raise ValueError(f"CausalActionTransformer: {len(blocks)} blocks, but config.n_layers is "
+                             f"{config.n_layers} (the cache holds one K/V per layer)")
+        if mask is None:
+            module = CTAMask(config.chunk) if config.temporal_mask == "cta" else FullCausalMask()
+            mask = TensorDictModule(module, *MASK_KEYS)
+        self.mask = mask
+        self.blocks = nn.ModuleList(blocks)
 
     @staticmethod
     def _init_weights(module):
         if isinstance(module, nn.Linear):
             nn.init.normal_(module.weight, std=0.02)
             nn.init.zeros_(module.bias)
+
+    @property
+    def cache_exact(self) -> bool:
+        """Whether cached history K/V equal recomputed ones (the mask keeps each history row in its chunk)."""
+        return bool(getattr(getattr(self.mask, "module", self.mask), "cache_exact", False))
 
     def embed(self, actions, first_step, offset=None):
         """Action tokens at steps ``first_step + arange(T)``: (B, T, A) -> (B, T, D)."""
@@ -339,33 +614,41 @@ class CausalActionTransformer(nn.Module):
         t_emb = self.timestep_embedding(timestep)                             # (N, D)
         return torch.cat([t_emb[:, None], obs_tokens], dim=1)
 
-    def target_memory_kv(self, timesteps, obs_tokens):
-        """Each layer's VACA keys and values of the targets' memory, for every denoising step at once.
+    def target_memories(self, timesteps, obs_tokens):
+        """What each layer reads as ``"target_memory"`` at each of K timesteps, computed at once.
 
         The observation does not change during an AR step and the timesteps
-        are the schedule's, so this is computed once per AR step instead of
-        once per denoising step and layer. Returns one tensor
-        (K, layers, 2, B, H, 1 + T_mem, d): a single input per denoising
-        step keeps a compiled step's guards few.
+        are the schedule's, so the memory ``[t_emb, obs tokens]`` of every
+        denoising step is made once per AR step, and a conditioning part
+        with a ``project_memory`` method (VACA's key/value projection)
+        projects all of them in one call. Returns one (K, B, ...) tensor
+        per layer.
         """
         K, (B, T, D) = timesteps.shape[0], obs_tokens.shape
         t_emb = self.timestep_embedding(timesteps)                            # (K, D)
         memory = torch.cat([t_emb[:, None, None].expand(K, B, 1, D),
                             obs_tokens[None].expand(K, B, T, D)], dim=2)      # (K, B, 1 + T_mem, D)
-        memory = memory.reshape(K * B, T + 1, D)                              # (K * B, S, D)
-        kv = [torch.stack(block.vaca.project(memory)) for block in self.blocks]  # (2, K * B, H, S, d) per layer
-        kv = torch.stack(kv)                                                  # (layers, 2, K * B, H, S, d)
-        kv = kv.view(*kv.shape[:2], K, B, *kv.shape[3:])                      # (layers, 2, K, B, H, S, d)
-        return kv.permute(2, 0, 1, 3, 4, 5, 6)                                # (K, layers, 2, B, H, S, d)
+        per_layer = []
+        for block in self.blocks:
+            project = getattr(getattr(block["conditioning"], "module", None), "project_memory", None)
+            if project is None:
+                per_layer.append(memory)
+            else:
+                per_layer.append(project(memory.flatten(0, 1)).unflatten(0, (K, B)))  # (K, B, ...)
+        return per_layer
+
+    def attention_mask(self, history_mask, history, targets):
+        """The mask module's mask for ``history`` (B, n_hist, ...) computed under ``targets`` (B, M, ...)."""
+        return run_module(self.mask, {HISTORY_MASK: history_mask, HISTORY: history, TARGETS: targets})[MASK]
 
     def forward(self, targets, timestep, obs_tokens, history, history_mask, history_obs_tokens,
-                step, offset=None, past_kv=None, target_memory_kv=None, mask=None, need_kv=True):
+                step, offset=None, past_kv=None, target_memory=None, mask=None, need_kv=True):
         """Predict the clean targets (or their noise) and the history K/V.
 
         Args:
             targets: (B, M, A) noisy targets.
             timestep: (B,) diffusion timesteps of the targets (None when
-                ``target_memory_kv``, which carries them, is given).
+                ``target_memory``, which carries them, is given).
             obs_tokens: (B, T_mem, D) the current observation's tokens.
             history: (B, L - n_cached, A) the history actions to compute.
             history_mask: (B, L) which of all L slots hold an action.
@@ -373,40 +656,45 @@ class CausalActionTransformer(nn.Module):
             step: (B,) env step of the first target.
             offset: (B,) cyclic offset (training) or None.
             past_kv: (B, layers, 2, H, n_cached, d) cached history K/V or None.
-            target_memory_kv: this step's (layers, 2, B, H, S, d) slice of
-                :meth:`target_memory_kv` (sampling); None computes it here.
-            mask: the CTA mask, when the caller built it already.
+            target_memory: per layer, this step's slice of
+                :meth:`target_memories` (sampling); None computes it here.
+            mask: the attention mask, when the caller built it already.
             need_kv: False skips returning the history K/V.
 
         Returns:
             prediction (B, M, A) and the computed history's K/V
             (B, layers, 2, H, L - n_cached, d).
         """
-        c = self.config.chunk
-        B, M, _ = targets.shape
-        L = history_mask.shape[1]
-        n_hist = history.shape[1]
-        n_cached = L - n_hist
-        x = torch.cat([
-            self.embed(history, step - n_hist, offset),                       # (B, n_hist, D)
-            self.embed(targets, step, offset),                                # (B, M, D)
-        ], dim=1)                                                             # (B, n_hist + M, D)
-        if target_memory_kv is None:
+        cfg = self.config
+        B, n_hist = targets.shape[0], history.shape[1]
+        env = {
+            HISTORY: self.embed(history, step - n_hist, offset),              # (B, n_hist, D)
+            TARGETS: self.embed(targets, step, offset),                       # (B, M, D)
+            HISTORY_MASK: history_mask,                                       # (B, L)
+        }
+        if target_memory is None:
             target_memory = [self.memory(timestep, obs_tokens)] * len(self.blocks)  # (B, 1 + T_mem, D)
-        else:
-            target_memory = [(kv[0], kv[1]) for kv in target_memory_kv]       # (B, H, S, d) x2 per layer
-        history_memory = None
+        env[TARGET_MEMORY] = target_memory[0]
         if n_hist:
             chunk_obs = history_obs_tokens.reshape(-1, *history_obs_tokens.shape[2:])  # (B * n_chunks, T_mem, D)
-            t0 = torch.zeros(chunk_obs.shape[0], dtype=torch.long, device=x.device)
-            history_memory = self.memory(t0, chunk_obs)                       # (B * n_chunks, 1 + T_mem, D)
+            t0 = torch.zeros(chunk_obs.shape[0], dtype=torch.long, device=chunk_obs.device)
+            env[HISTORY_MEMORY] = self.memory(t0, chunk_obs)                  # (B * n_chunks, 1 + T_mem, D)
+        else:
+            env[HISTORY_MEMORY] = obs_tokens.new_zeros(0, 1 + obs_tokens.shape[1], obs_tokens.shape[2])
         if mask is None:
-            mask = cta_mask(history_mask, M, c, n_cached)                     # (B, n_hist + M, L + M)
+            run_module(self.mask, env)                                        # (B, n_hist + M, L + M)
+        else:
+            env[MASK] = mask
+        empty = env[TARGETS].new_zeros(B, cfg.n_heads, 0, cfg.d_head)         # (B, H, 0, d)
         new_kv = []
         for i, block in enumerate(self.blocks):
-            past = None if past_kv is None else (past_kv[:, i, 0], past_kv[:, i, 1])
-            x, (k, v) = block(x, n_hist, c, history_memory, target_memory[i], mask, past)
+            env[TARGET_MEMORY] = target_memory[i]
+            if past_kv is None:
+                env[PAST_K] = env[PAST_V] = empty
+            else:
+                env[PAST_K], env[PAST_V] = past_kv[:, i, 0], past_kv[:, i, 1]  # (B, H, n_cached, d)
+            run_module(block, env)
             if need_kv:
-                new_kv.append(torch.stack([k, v], dim=1))                     # (B, 2, H, n_hist, d)
-        prediction = self.action_out(self.ln_out(x[:, n_hist:]))              # (B, M, A)
+                new_kv.append(torch.stack([env[K], env[V]], dim=1))           # (B, 2, H, n_hist, d)
+        prediction = self.action_out(self.ln_out(env[TARGETS]))               # (B, M, A)
         return prediction, (torch.stack(new_kv, dim=1) if need_kv else None)  # (B, layers, 2, H, n_hist, d)
