@@ -1,4 +1,4 @@
-"""The CTA mask, enumerated against the rule of DESIGN section 1."""
+"""The CTA mask, enumerated against the rule in docs/design.md ("The CTA mask")."""
 import itertools
 
 import pytest
@@ -10,7 +10,7 @@ L, C, M = 8, 4, 6
 
 
 def rule(q, k, valid):
-    """DESIGN §1, one pair at a time: q, k index [history (L), targets (M)]."""
+    """docs/design.md's rule, one pair at a time: q, k index [history (L), targets (M)]."""
     q_hist, k_hist = q < L, k < L
     if q_hist:
         if q == k:

@@ -1,7 +1,7 @@
 """CDP's training windows as a TorchRL ``Sampler``, over any storage that holds episodes.
 
-A window at frame ``t`` of an episode is what ``CausalDiffusionPolicy.loss`` reads (DESIGN
-section 1): the ``T_o`` observation frames ending at ``t`` (the episode's first frame repeated
+A window at frame ``t`` of an episode is what ``CausalDiffusionPolicy.loss`` reads (see
+docs/design.md, "Data"): the ``T_o`` observation frames ending at ``t`` (the episode's first frame repeated
 before its start), the targets ``actions[t, t+M)`` (the last action repeated past the end), the
 history ``actions[t-L, t)`` with the slots before the start masked, and each history chunk's
 observation, the ``T_o`` frames ending at the chunk's first action.

@@ -1,0 +1,166 @@
+"""The TensorDictModule blocks against the plain-module blocks they replaced, timed in one process.
+
+    python benchmarks/composition.py [--ref 3208d9c] [--quick]
+
+``--ref`` is a git commit of this repository whose ``src/cdp`` is imported beside the working
+tree's (as ``cdp_ref``); both build the same model, and their calls are timed in alternating
+rounds, so the machine's drift (this VM's speed moves 20-50 % within an hour) hits both alike.
+Rows: one AR step at batch 1 (the latency table's settings: CDP cached and DP, float32 and
+bfloat16 weights, eager and ``optimize_for_inference``), the cached and uncached AR step at
+batch 16, and a training step (loss, backward) at batch 16. Writes results/composition.md and
+composition.png.
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from _common import RESULTS, header, write
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def import_ref(ref: str):
+    """The package ``src/cdp`` of commit ``ref``, imported as ``cdp_ref``."""
+    tmp = Path(tempfile.mkdtemp(prefix="cdp_ref_"))
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", ref, "src/cdp"], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(tmp)], input=archive, check=True)
+    pkg = tmp / "cdp_ref"
+    (tmp / "src" / "cdp").rename(pkg)
+    for path in pkg.rglob("*.py"):
+        text = path.read_text()
+        path.write_text(re.sub(r"\b(from|import) cdp\b", r"\1 cdp_ref", text))
+    sys.path.insert(0, str(tmp))
+    import cdp_ref
+
+    return cdp_ref
+
+
+def sample_call(pkg, B, L, dtype, compiled, cached, size):
+    cfg = pkg.CDPConfig(history=L, chunk=4, n_valid=8, n_redundant=4, n_heads=4, cyclic_period=max(32, L + 12),
+                        dropout=0.0, **size)
+    torch.manual_seed(0)
+    sampler = pkg.modules.DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
+    if compiled:
+        sampler.optimize_for_inference()
+    g = torch.Generator().manual_seed(0)
+    D, T = cfg.d_model, 2
+    args = (torch.randn(B, T, D, generator=g).to(dtype), torch.randn(B, L, 4, generator=g).to(dtype),
+            torch.ones(B, L, dtype=torch.bool), torch.randn(B, cfg.n_chunks, T, D, generator=g).to(dtype),
+            torch.full((B,), 1000, dtype=torch.long))
+    noise = torch.randn(B, cfg.horizon, 4, generator=g).to(dtype)
+    past = None
+    if cached and L:
+        past = torch.randn(B, cfg.n_layers, 2, cfg.n_heads, L - min(cfg.n_valid, L), cfg.d_head, generator=g).to(dtype)
+
+    def run():
+        with torch.inference_mode():
+            return sampler.sample(*args, noise=noise, past_kv=past)[0]
+
+    return run
+
+
+def train_call(pkg, B, size):
+    cfg = pkg.CDPConfig(history=20, chunk=4, n_valid=8, n_redundant=4, n_heads=4, cyclic_period=32, dropout=0.0, **size)
+    torch.manual_seed(0)
+    sampler = pkg.modules.DiffusionSampler(action_dim=4, config=cfg).train()
+    g = torch.Generator().manual_seed(0)
+    D, T, L = cfg.d_model, 2, 20
+    batch = (torch.randn(B, cfg.horizon, 4, generator=g), torch.randn(B, T, D, generator=g),
+             torch.randn(B, L, 4, generator=g), torch.ones(B, L, dtype=torch.bool),
+             torch.randn(B, cfg.n_chunks, T, D, generator=g), torch.randint(0, 100, (B,), generator=g))
+
+    def run():
+        sampler.zero_grad(set_to_none=True)
+        sampler.loss(*batch, generator=torch.Generator().manual_seed(1)).backward()
+
+    return run
+
+
+def interleaved(a, b, rounds, iters):
+    """Median ms per call of ``a`` and ``b`` over ``rounds`` rounds, the order alternating each round."""
+    for fn in (a, b, a, b):
+        fn()
+    times = {0: [], 1: []}
+    for r in range(rounds):
+        for i in ((0, 1) if r % 2 == 0 else (1, 0)):
+            fn = (a, b)[i]
+            t0 = time.perf_counter()
+            for _ in range(iters):
+                fn()
+            times[i].append((time.perf_counter() - t0) / iters * 1e3)
+    return statistics.median(times[0]), statistics.median(times[1])
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--ref", default="3208d9c", help="the commit to compare against (default: the last with "
+                                                    "plain-module blocks)")
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--rounds", type=int, default=8)
+    args = p.parse_args()
+    import cdp
+
+    ref = import_ref(args.ref)
+    size = dict(d_model=32, n_layers=2) if args.quick else dict(d_model=256, n_layers=8)
+    rounds, iters = (2, 2) if args.quick else (args.rounds, 10)
+    rows = []
+    settings = [("CDP L=20 cached", 1, 20, dtype, compiled) for dtype in (torch.float32, torch.bfloat16)
+                for compiled in ((False,) if args.quick else (False, True))]
+    settings += [("DP L=0", 1, 0, dtype, compiled) for dtype in (torch.float32, torch.bfloat16)
+                 for compiled in ((False,) if args.quick else (False, True))]
+    for name, B, L, dtype, compiled in settings:
+        old = sample_call(ref, B, L, dtype, compiled, True, size)
+        new = sample_call(cdp, B, L, dtype, compiled, True, size)
+        t_old, t_new = interleaved(old, new, rounds, iters)
+        rows.append((f"{name}, {str(dtype)[6:]}{', optimize_for_inference' if compiled else ''}, batch {B}",
+                     t_old, t_new))
+        print(rows[-1], flush=True)
+    for cached in (True, False):
+        old, new = (sample_call(pkg, 16, 64, torch.float32, False, cached, size) for pkg in (ref, cdp))
+        t_old, t_new = interleaved(old, new, rounds, max(2, iters // 4))
+        rows.append((f"CDP L=64 {'cached' if cached else 'uncached'}, float32, batch 16", t_old, t_new))
+        print(rows[-1], flush=True)
+    old, new = train_call(ref, 16, size), train_call(cdp, 16, size)
+    t_old, t_new = interleaved(old, new, rounds, max(2, iters // 4))
+    rows.append(("training step (loss + backward), float32, batch 16", t_old, t_new))
+    lines = ["# TensorDictModule blocks against plain-module blocks (same process, alternating rounds)\n", header(),
+             f"- reference: commit `{args.ref}` (plain `nn.Module` blocks); new: this tree (blocks as "
+             "TensorDictSequentials of CTA / conditioning / MLP TensorDictModules, run through `run_module`)\n",
+             f"- width {size['d_model']}, {size['n_layers']} layers, 4 heads, 8 + 4 targets, 10 DDIM steps; "
+             f"median ms of {rounds} alternating rounds of {iters} calls (batch 16 and training: fewer calls)\n",
+             "| setting | reference ms | new ms | new / reference |", "|---|---|---|---|"]
+    for name, a, b in rows:
+        lines.append(f"| {name} | {a:.2f} | {b:.2f} | {b / a:.3f} |")
+    worst = max(b / a for _, a, b in rows)
+    lines.append(f"\nWorst ratio: {worst:.3f} (the goal: within 5 %, i.e. <= 1.05).")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 0.4 * len(rows) + 1.2))
+    ax.barh([r[0] for r in rows], [b / a for _, a, b in rows])
+    ax.axvline(1.0, color="k", lw=0.8)
+    ax.axvline(1.05, color="r", ls="--", lw=0.8, label="+5 %")
+    ax.set_xlabel("new / reference time")
+    ax.tick_params(axis="y", labelsize=7)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    name = "composition_quick" if args.quick else "composition"
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    fig.savefig(RESULTS / f"{name}.png", dpi=120)
+    lines.append(f"\n![{name}]({name}.png)\n")
+    write(name, "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
