@@ -87,7 +87,7 @@ def train_call(pkg, B, size):
 
 def interleaved(a, b, rounds, iters):
     """Median ms per call of ``a`` and ``b`` over ``rounds`` rounds, the order alternating each round."""
-    for fn in (a, b, a, b):
+    for fn in (a, b) * 5:  # past first-call effects (allocator growth, kernel caches) for both
         fn()
     times = {0: [], 1: []}
     for r in range(rounds):
@@ -97,7 +97,7 @@ def interleaved(a, b, rounds, iters):
             for _ in range(iters):
                 fn()
             times[i].append((time.perf_counter() - t0) / iters * 1e3)
-    return statistics.median(times[0]), statistics.median(times[1])
+    return statistics.median(times[0]), statistics.median(times[1]), min(times[0]), min(times[1])
 
 
 def main():
@@ -105,7 +105,7 @@ def main():
     p.add_argument("--ref", default="3208d9c", help="the commit to compare against (default: the last with "
                                                     "plain-module blocks)")
     p.add_argument("--quick", action="store_true")
-    p.add_argument("--rounds", type=int, default=8)
+    p.add_argument("--rounds", type=int, default=12)
     args = p.parse_args()
     import cdp
 
@@ -120,35 +120,34 @@ def main():
     for name, B, L, dtype, compiled in settings:
         old = sample_call(ref, B, L, dtype, compiled, True, size)
         new = sample_call(cdp, B, L, dtype, compiled, True, size)
-        t_old, t_new = interleaved(old, new, rounds, iters)
         rows.append((f"{name}, {str(dtype)[6:]}{', optimize_for_inference' if compiled else ''}, batch {B}",
-                     t_old, t_new))
+                     *interleaved(old, new, rounds, iters)))
         print(rows[-1], flush=True)
     for cached in (True, False):
         old, new = (sample_call(pkg, 16, 64, torch.float32, False, cached, size) for pkg in (ref, cdp))
-        t_old, t_new = interleaved(old, new, rounds, max(2, iters // 4))
-        rows.append((f"CDP L=64 {'cached' if cached else 'uncached'}, float32, batch 16", t_old, t_new))
+        rows.append((f"CDP L=64 {'cached' if cached else 'uncached'}, float32, batch 16",
+                     *interleaved(old, new, rounds, max(2, iters // 4))))
         print(rows[-1], flush=True)
     old, new = train_call(ref, 16, size), train_call(cdp, 16, size)
-    t_old, t_new = interleaved(old, new, rounds, max(2, iters // 4))
-    rows.append(("training step (loss + backward), float32, batch 16", t_old, t_new))
+    rows.append(("training step (loss + backward), float32, batch 16", *interleaved(old, new, rounds, max(2, iters // 4))))
     lines = ["# TensorDictModule blocks against plain-module blocks (same process, alternating rounds)\n", header(),
              f"- reference: commit `{args.ref}` (plain `nn.Module` blocks); new: this tree (blocks as "
              "TensorDictSequentials of CTA / conditioning / MLP TensorDictModules, run through `run_module`)\n",
              f"- width {size['d_model']}, {size['n_layers']} layers, 4 heads, 8 + 4 targets, 10 DDIM steps; "
              f"median ms of {rounds} alternating rounds of {iters} calls (batch 16 and training: fewer calls)\n",
-             "| setting | reference ms | new ms | new / reference |", "|---|---|---|---|"]
-    for name, a, b in rows:
-        lines.append(f"| {name} | {a:.2f} | {b:.2f} | {b / a:.3f} |")
-    worst = max(b / a for _, a, b in rows)
-    lines.append(f"\nWorst ratio: {worst:.3f} (the goal: within 5 %, i.e. <= 1.05).")
+             "| setting | reference ms (median / min) | new ms (median / min) | new / reference (median / min) |",
+             "|---|---|---|---|"]
+    for name, a, b, a_min, b_min in rows:
+        lines.append(f"| {name} | {a:.2f} / {a_min:.2f} | {b:.2f} / {b_min:.2f} | {b / a:.3f} / {b_min / a_min:.3f} |")
+    worst = max(r[2] / r[1] for r in rows)
+    lines.append(f"\nWorst median ratio: {worst:.3f} (the goal: within 5 %, i.e. <= 1.05).")
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 0.4 * len(rows) + 1.2))
-    ax.barh([r[0] for r in rows], [b / a for _, a, b in rows])
+    ax.barh([r[0] for r in rows], [r[2] / r[1] for r in rows])
     ax.axvline(1.0, color="k", lw=0.8)
     ax.axvline(1.05, color="r", ls="--", lw=0.8, label="+5 %")
     ax.set_xlabel("new / reference time")

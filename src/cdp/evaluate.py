@@ -8,18 +8,26 @@ import torch
 __all__ = ["evaluate"]
 
 
-def _noise_transforms(obs: str, noise: float):
-    if not noise:
-        return ()
-    from .envs import GaussianNoise
+def _degradations(obs: str, noise: float, dropout: float = 0.0, occlusion: float = 0.0):
+    from .envs import DropPoints, GaussianNoise, OccludePoints
 
     key = {"state": "observation", "pixels": "pixels", "point_cloud": "point_cloud", "keypoints": "keypoints"}[obs]
-    return (GaussianNoise(key, std=noise, seed=0),)
+    if (dropout or occlusion) and obs != "point_cloud":
+        raise ValueError(f"evaluate: dropout and occlusion degrade point clouds; obs is {obs!r}")
+    out = []
+    if dropout:
+        out.append(DropPoints(key, dropout, seed=1))
+    if occlusion:
+        out.append(OccludePoints(key, occlusion, seed=2))
+    if noise:
+        out.append(GaussianNoise(key, std=noise, seed=0))
+    return tuple(out)
 
 
 @torch.no_grad()
 def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_steps: int = 200, seed: int = 100_000,
-             n_envs: int = 1, noise: float = 0.0, use_cache: bool | None = None, progress: bool = False,
+             n_envs: int = 1, noise: float = 0.0, dropout: float = 0.0, occlusion: float = 0.0,
+             use_cache: bool | None = None, progress: bool = False,
              env_kwargs: dict | None = None, return_frames: bool = False) -> dict:
     """Success rate, mean return, mean best-step reward and mean length of ``policy`` on ``episodes`` episodes.
 
@@ -28,7 +36,9 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     than one) runs the same number of episodes, so the fast, successful
     episodes of one env cannot crowd out the slow ones of another. ``noise``
     adds Gaussian noise of that scale to the main observation (point cloud,
-    image or state), as the paper's robustness study does.
+    image or state), as the paper's robustness study does; ``dropout`` loses
+    that fraction of a point cloud's points at random, ``occlusion`` hides
+    that fraction on one side of the scene (``DropPoints``, ``OccludePoints``).
     """
     for name, value in (("episodes", episodes), ("n_envs", n_envs), ("max_steps", max_steps)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -41,7 +51,7 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     from .envs import make_env
 
     env_kwargs = dict(env_kwargs or {})
-    transforms = _noise_transforms(obs, noise)
+    transforms = _degradations(obs, noise, dropout, occlusion)
 
     def make(i=0):
         return make_env(env_name, obs=obs, max_steps=max_steps, seed=seed + 1000 * i, obs_frames=policy.config.obs_frames,

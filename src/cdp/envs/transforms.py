@@ -5,7 +5,7 @@ import torch
 from torchrl.data import Unbounded
 from torchrl.envs.transforms import CatFrames, Compose, Transform, UnsqueezeTransform
 
-__all__ = ["FrameStack", "GaussianNoise", "SubsamplePoints", "LowerResolution"]
+__all__ = ["FrameStack", "GaussianNoise", "SubsamplePoints", "DropPoints", "OccludePoints", "LowerResolution"]
 
 
 def FrameStack(shapes: dict, n_frames: int) -> Compose:
@@ -88,6 +88,74 @@ class SubsamplePoints(_ObservationDegradation):
         shape[-2] = self.n
         observation_spec[self.key] = Unbounded(shape=shape, dtype=spec.dtype, device=spec.device)
         return observation_spec
+
+
+def _refill(obs, keep):
+    """The kept points of each cloud in ``obs`` [..., N, C], repeated cyclically to N: same shape, fewer distinct
+    points, as a sensor that returns fewer hits would give after the fixed-size sampling of the pipeline."""
+    lead, (N, C) = obs.shape[:-2], obs.shape[-2:]
+    flat, keep = obs.reshape(-1, N, C), keep.reshape(-1, N)
+    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)        # kept points first
+    n_kept = keep.sum(1, keepdim=True).clamp(min=1)                          # (clouds, 1)
+    slot = torch.arange(N, device=obs.device)[None] % n_kept                 # (clouds, N)
+    idx = order.gather(1, slot)
+    return flat.gather(1, idx[..., None].expand(-1, -1, C)).reshape(*lead, N, C)
+
+
+class DropPoints(_ObservationDegradation):
+    """Sensor dropout: each point of a cloud is lost with probability ``fraction`` (the shape is kept by
+    repeating the points that remain).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> cloud = torch.arange(64.).reshape(64, 1).expand(64, 3)
+        >>> out = DropPoints("point_cloud", fraction=0.75, seed=0)(TensorDict(point_cloud=cloud))["point_cloud"]
+        >>> out.shape, out[:, 0].unique().numel() < 32
+        (torch.Size([64, 3]), True)
+    """
+
+    def __init__(self, key, fraction: float, seed: int | None = None):
+        super().__init__(key, seed)
+        if not 0.0 <= fraction < 1.0:
+            raise ValueError(f"DropPoints({key!r}): fraction must lie in [0, 1), got {fraction}")
+        self.fraction = float(fraction)
+
+    def _apply_transform(self, obs):
+        keep = torch.rand(obs.shape[:-1], generator=self.generator).to(obs.device) >= self.fraction
+        return _refill(obs, keep)
+
+
+class OccludePoints(_ObservationDegradation):
+    """Occlusion: the ``fraction`` of a cloud's points lying furthest along a random horizontal direction are
+    hidden, as by an object between the camera and that side of the scene (the shape is kept by repeating
+    the visible points). A new direction for every observation.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> cloud = torch.randn(128, 3)
+        >>> out = OccludePoints("point_cloud", fraction=0.5, seed=0)(TensorDict(point_cloud=cloud))["point_cloud"]
+        >>> out.shape, out.unique(dim=0).shape[0] <= 64
+        (torch.Size([128, 3]), True)
+    """
+
+    def __init__(self, key, fraction: float, seed: int | None = None):
+        super().__init__(key, seed)
+        if not 0.0 <= fraction < 1.0:
+            raise ValueError(f"OccludePoints({key!r}): fraction must lie in [0, 1), got {fraction}")
+        self.fraction = float(fraction)
+
+    def _apply_transform(self, obs):
+        lead, N = obs.shape[:-2], obs.shape[-2]
+        angle = 2 * torch.pi * torch.rand(lead.numel() or 1, generator=self.generator)
+        direction = torch.stack([angle.cos(), angle.sin()], dim=-1).to(obs.device, obs.dtype)  # (clouds, 2)
+        along = (obs.reshape(-1, N, obs.shape[-1])[..., :2] * direction[:, None]).sum(-1)     # (clouds, N)
+        n_hidden = int(round(self.fraction * N))
+        keep = torch.ones_like(along, dtype=torch.bool)
+        if n_hidden:
+            keep.scatter_(1, along.topk(n_hidden, dim=1).indices, False)
+        return _refill(obs, keep.reshape(*lead, N))
 
 
 class LowerResolution(_ObservationDegradation):

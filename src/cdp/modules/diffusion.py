@@ -279,8 +279,13 @@ class DiffusionSampler(TensorDictModuleBase):
         timesteps = self.schedule.timesteps
         a_t = self.schedule.alphas_cumprod[timesteps]
         a_prev = self.schedule.alphas_prev
-        # memory[i]: each layer's target memory at denoising step i
-        memory = list(zip(*(m.unbind(0) for m in net.target_memories(timesteps, obs_tokens))))
+        # memory[i]: each layer's target memory at denoising step i; one (layers, B, ...) tensor when the layers'
+        # parts agree on its shape, so a compiled step checks one input, not one per layer.
+        per_layer = net.target_memories(timesteps, obs_tokens)               # per layer (K, B, ...)
+        if all(m.shape == per_layer[0].shape for m in per_layer):
+            memory = torch.stack(per_layer, dim=1)                            # (K, layers, B, ...)
+        else:
+            memory = list(zip(*(m.unbind(0) for m in per_layer)))
         if past_kv is None:
             mask = net.attention_mask(history_mask, history, noise)
         else:

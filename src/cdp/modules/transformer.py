@@ -101,20 +101,27 @@ def run_module(module: TensorDictModuleBase, env: dict) -> dict:
         tensor([2., 2.])
     """
     if isinstance(module, TensorDictSequential):
-        parts = module.module.values() if isinstance(module.module, nn.ModuleDict) else module.module
-        for part in parts:
+        for part in module._modules["module"]._modules.values():  # (ModuleDict or ModuleList) no __getattr__
             run_module(part, env)
         return env
     if type(module) is TensorDictModule:
-        missing = [k for k in module.in_keys if k not in env]
-        if missing:
-            raise KeyError(f"{type(module.module).__name__} reads {missing}, which no earlier part wrote "
-                           f"(available: {sorted(map(str, env))})")
-        if module._kwargs is not None:
-            out = module.module(**{kw: env[k] for kw, k in zip(module._kwargs, module.in_keys)})
+        fn = module._modules["module"]
+        try:
+            if module._kwargs is not None:
+                out = fn(**{kw: env[k] for kw, k in zip(module._kwargs, module.in_keys)})
+            else:
+                out = fn(*[env[k] for k in module.in_keys])
+        except KeyError as err:
+            missing = [k for k in module.in_keys if k not in env]
+            if not missing:
+                raise
+            raise KeyError(f"{type(fn).__name__} reads {missing}, which no earlier part wrote "
+                           f"(available: {sorted(map(str, env))})") from err
+        if isinstance(out, tuple):
+            for key, value in zip(module.out_keys, out):
+                env[key] = value
         else:
-            out = module.module(*(env[k] for k in module.in_keys))
-        env.update(zip(module.out_keys, out if isinstance(out, tuple) else (out,)))
+            env[module.out_keys[0]] = out
         return env
     td = module(TensorDict(env, batch_size=[]))
     env.update({k: td.get(k) for k in module.out_keys})
@@ -299,6 +306,8 @@ class CausalTemporalAttention(nn.Module):
         p = self.dropout if self.training else 0.0
         y = _attention(q, k_all, v_all, mask[:, None], p)                      # (B, H, T, d)
         x = x + self.drop(self.proj(y.transpose(1, 2).reshape(B, T, D)))      # (B, T, D)
+        if not n_hist:  # a later denoising step: the targets only
+            return history, x, k[:, :, :0], v[:, :, :0]
         return x[:, :n_hist], x[:, n_hist:], k[:, :, :n_hist], v[:, :, :n_hist]
 
 
@@ -420,7 +429,9 @@ class ActionMLP(nn.Module):
 
     def forward(self, history, targets):
         n_hist = history.shape[1]
-        x = torch.cat([history, targets], dim=1) if n_hist else targets       # (B, T, D)
+        if not n_hist:
+            return history, targets + self.net(self.ln(targets))              # (B, M, D)
+        x = torch.cat([history, targets], dim=1)                              # (B, T, D)
         x = x + self.net(self.ln(x))                                          # (B, T, D)
         return x[:, :n_hist], x[:, n_hist:]
 

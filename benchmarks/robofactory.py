@@ -1,0 +1,316 @@
+"""The paper's RoboFactory studies at a CPU budget: Table 1's RoboFactory columns, the degraded-observation
+curve (Fig. 4a) and the ablations on Lift Barrier.
+
+    python benchmarks/robofactory.py table      [--seeds 0 1 2] [--steps 1500] ...   # CDP/DP (64x64 images), CDP3/DP3 (128 points)
+    python benchmarks/robofactory.py degraded   [--seeds 0 1 2] ...                   # CDP3/DP3 on clean 64-point clouds, evaluated degraded
+    python benchmarks/robofactory.py ablations  [--seeds 0] ...                       # CDP3: history noise, chunk, history / target lengths
+    python benchmarks/robofactory.py report                                           # the tables and plots from the runs so far
+    python benchmarks/robofactory.py calibrate                                        # what one run of each kind costs here
+
+Protocol (the same for every method of a comparison): the seed changes the demonstrations (the
+expert's episodes from that seed on), the training and the evaluation episodes together; the
+methods of one seed share the demonstrations, encoder, model size, optimiser, steps and
+evaluation. Each run is evaluated at ``--evals`` checkpoints of ``--episodes`` episodes (the
+MetaWorld table's protocol, scaled down; the paper evaluates 100 episodes at the last epoch), and
+its score is the mean over those checkpoints; the table gives the mean and spread over seeds and
+each score's binomial standard error. The RoboFactory settings of the paper (history noise 1/2,
+images 64x64, clouds 128 points) are kept; the model and the steps are scaled to a 2-core CPU.
+Evaluation episodes run in ``--eval-envs`` parallel envs.
+
+Every finished run is written to ``results/robofactory_runs.json`` at once, so an interrupted
+command continues where it stopped (a run is keyed by study, task, obs, method, its settings,
+seed and steps). Writes ``results/robofactory.md`` and ``robofactory_*.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+
+from _common import RESULTS, header
+
+TASKS = ("lift-barrier", "place-food")
+PAPER_TABLE = {  # Table 1 of the paper, RoboFactory columns: success in %
+    ("lift-barrier", "pixels", "cdp"): 22, ("lift-barrier", "pixels", "dp"): 29,
+    ("lift-barrier", "point_cloud", "cdp"): 40, ("lift-barrier", "point_cloud", "dp"): 35,
+    ("place-food", "pixels", "cdp"): 22, ("place-food", "pixels", "dp"): 17,
+    ("place-food", "point_cloud", "cdp"): 19, ("place-food", "point_cloud", "dp"): 13,
+}
+# The degradations of the robustness study, fixed before any run (not picked from results). Gaussian point
+# noise goes well past the 1-4 cm that did not hurt DP3 on MetaWorld.
+DEGRADATIONS = [("clean", {}), ("noise 1 cm", {"noise": 0.01}), ("noise 3 cm", {"noise": 0.03}),
+                ("noise 6 cm", {"noise": 0.06}), ("noise 12 cm", {"noise": 0.12}),
+                ("dropout 50 %", {"dropout": 0.5}), ("dropout 80 %", {"dropout": 0.8}),
+                ("occlusion 30 %", {"occlusion": 0.3}), ("occlusion 50 %", {"occlusion": 0.5})]
+ABLATIONS = {  # the paper's ablation tables on Lift Barrier (CDP3), success in %
+    "history noise": [("1/9", {"history_noise": 1 / 9}, 30), ("1/6", {"history_noise": 1 / 6}, 40),
+                      ("1/3", {"history_noise": 1 / 3}, 36), ("1", {"history_noise": 1.0}, 25),
+                      ("3", {"history_noise": 3.0}, 25), ("6", {"history_noise": 6.0}, 23)],
+    # chunk must divide the history and n_valid: history 16, 8 + 4 targets
+    "chunk": [(str(c), {"chunk": c, "history": 16, "n_valid": 8, "n_redundant": 4}, p)
+              for c, p in ((1, 1), (2, 5), (4, 35), (8, 40))],
+    "history (targets 4 + 4)": [(str(L), {"history": L, "n_valid": 4, "n_redundant": 4}, p)
+                                for L, p in ((4, 0), (8, 0), (16, 36))],
+    "history (targets 4 + 8)": [(str(L), {"history": L, "n_valid": 4, "n_redundant": 8}, p)
+                                for L, p in ((4, 0), (8, 6), (16, 37))],
+    # 8 - ? - 8: n_valid 2 needs chunk 2 (chunks must tile n_valid)
+    "valid targets (history 8, 8 redundant)": [(str(v), {"history": 8, "n_valid": v, "n_redundant": 8,
+                                                          "chunk": min(4, v)}, p) for v, p in ((2, 0), (4, 6), (8, 33))],
+}
+
+
+def model_config(kind: str, args, **changes) -> dict:
+    """The model of every run: the paper's history / targets / chunk and RoboFactory's history noise 1/2,
+    at a width and depth a 2-core CPU trains in minutes."""
+    cfg = dict(history=20, n_valid=8, n_redundant=4, chunk=4, history_noise=0.5, d_model=args.width,
+               n_layers=args.layers, n_heads=4, cyclic_period=64, dropout=0.1, num_inference_steps=10)
+    cfg.update(changes)
+    if kind == "dp":
+        cfg["history"] = 0
+    return cfg
+
+
+def dataset(task: str, obs: str, points: int, seed: int, args):
+    from cdp.data import DemoDataset, collect_demos
+
+    name = f"{task}-{obs}{'-' + str(points) if obs == 'point_cloud' else ''}-seed{seed}"
+    path = args.work / "data" / name
+    kw = {"num_points": points} if obs == "point_cloud" else {"image_size": 64}
+    # collect_demos resumes: a rerun appends the missing episodes, never rewrites the kept ones.
+    if not (path / "meta.json").exists() or DemoDataset.load(path).n_episodes < args.demos:
+        collect_demos(f"robofactory/{task}", obs, episodes=args.demos, seed=seed, out=path, progress=False, **kw)
+    return DemoDataset.load(path)
+
+
+def _evaluate(policy, task, obs, points, seed, args, **degrade):
+    from cdp.evaluate import evaluate
+
+    kw = {"num_points": points} if obs == "point_cloud" else {"image_size": 64}
+    t0 = time.time()
+    r = evaluate(policy, f"robofactory/{task}", obs, episodes=args.episodes, seed=100_000 + 1000 * seed,
+                 n_envs=args.eval_envs, env_kwargs=kw, **degrade)
+    return {"success": r["success_rate"], "episodes": r["episodes"], "seconds": round(time.time() - t0, 1)}
+
+
+def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None, degraded=False) -> dict:
+    """One run: train on the seed's demonstrations, evaluate at ``args.evals`` checkpoints (and, for the
+    degraded study, the last checkpoint under each degradation)."""
+    from cdp.cli import _build_policy
+    from cdp.train import Trainer, TrainConfig
+
+    ds = dataset(task, obs, points, seed, args)
+    policy = _build_policy(ds, model_config(kind, args, **(changes or {})), kind, seed=seed)
+    tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
+                       ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
+    run_dir = args.work / "runs" / f"{study}-{task}-{obs}{points if obs == 'point_cloud' else ''}-{kind}-{seed}"
+    trainer = Trainer(policy, ds, tcfg, run_dir, progress=False)
+    evals, train_s = [], 0.0
+    for k in range(1, args.evals + 1):
+        t0 = time.time()
+        trainer.fit(steps=args.steps * k // args.evals - trainer.step)
+        train_s += time.time() - t0
+        evals.append(_evaluate(trainer.ema.model, task, obs, points, seed, args))
+    out = {"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed, "steps": args.steps,
+           "changes": changes or {}, "evals": evals, "score": sum(e["success"] for e in evals) / len(evals),
+           "train_seconds": round(train_s), "final_loss": sum(trainer.history[-50:]) / max(1, len(trainer.history[-50:])),
+           "demos": ds.n_episodes, "frames": len(ds)}
+    if degraded:
+        out["degraded"] = {name: _evaluate(trainer.ema.model, task, obs, points, seed, args, **d)
+                           for name, d in DEGRADATIONS}
+    return out
+
+
+def _key(r) -> str:
+    changes = ",".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in sorted(r["changes"].items()))
+    return f"{r['study']}/{r['task']}/{r['obs']}{r['points']}/{r['kind']}/{changes}/seed{r['seed']}/steps{r['steps']}"
+
+
+def _plan(args):
+    """(study, task, obs, points, kind, seed, changes, degraded) of every run the command asks for."""
+    plan = []
+    if args.command == "table":
+        for seed in args.seeds:
+            for task in args.tasks:
+                for obs in ("point_cloud", "pixels"):
+                    for kind in ("cdp", "dp"):
+                        plan.append(("table", task, obs, 128, kind, seed, {}, False))
+    elif args.command == "degraded":
+        for seed in args.seeds:
+            for kind in ("cdp", "dp"):
+                plan.append(("degraded", "lift-barrier", "point_cloud", 64, kind, seed, {}, True))
+    elif args.command == "ablations":
+        for seed in args.seeds:
+            for rows in ABLATIONS.values():
+                for _, changes, _ in rows:
+                    plan.append(("ablation", "lift-barrier", "point_cloud", 128, "cdp", seed, changes, False))
+    return plan
+
+
+def _stats(xs):
+    mean = sum(xs) / len(xs)
+    sd = math.sqrt(sum((x - mean) ** 2 for x in xs) / (len(xs) - 1)) if len(xs) > 1 else 0.0
+    return mean, sd
+
+
+def _se(p, n):
+    return 100 * math.sqrt(max(p * (1 - p), 1e-12) / max(n, 1))
+
+
+def report(runs: dict, args, name: str = "robofactory") -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rs = [r for r in runs.values() if r["steps"] == args.steps]
+    lines = ["# RoboFactory studies at a CPU budget\n", header(),
+             f"- command: `python robofactory.py {{table,degraded,ablations}}` with --steps {args.steps} "
+             f"--batch-size {args.batch_size} --lr {args.lr} --demos {args.demos} --evals {args.evals} "
+             f"--episodes {args.episodes} --width {args.width} --layers {args.layers}\n",
+             f"- model: width {args.width}, {args.layers} layers, 4 heads; CDP history 20, chunk 4, 8 + 4 targets, "
+             "history noise 1/2 (the paper's RoboFactory setting); DP / DP3: history 0, the same code path. Images "
+             "64 x 64, point clouds 128 points (64 for the degraded study). A seed changes the demonstrations, "
+             "training and evaluation together.\n",
+             f"- score of a run: success over {args.evals} checkpoints x {args.episodes} episodes; per cell the mean "
+             "and sample std over seeds, and (in brackets) the binomial standard error of one run's score.\n"]
+    # 1. Table 1
+    table = [r for r in rs if r["study"] == "table"]
+    if table:
+        lines += ["## Table 1, RoboFactory columns\n",
+                  "| task | method | success % per seed | mean | std | paper |", "|---|---|---|---|---|---|"]
+        for task in TASKS:
+            for obs, kind, label in (("point_cloud", "cdp", "CDP3"), ("point_cloud", "dp", "DP3"),
+                                     ("pixels", "cdp", "CDP"), ("pixels", "dp", "DP")):
+                cell = sorted((r for r in table if (r["task"], r["obs"], r["kind"]) == (task, obs, kind)),
+                              key=lambda r: r["seed"])
+                if not cell:
+                    continue
+                xs = [100 * r["score"] for r in cell]
+                n = sum(e["episodes"] for e in cell[0]["evals"])
+                m, sd = _stats(xs)
+                per = ", ".join(f"{x:.0f} (±{_se(x / 100, n):.0f})" for x in xs)
+                lines.append(f"| {task} | {label} | {per} | {m:.1f} | {sd:.1f} | {PAPER_TABLE[(task, obs, kind)]} |")
+        lines.append("")
+    # 2. degraded observations
+    deg = [r for r in rs if r["study"] == "degraded"]
+    if deg:
+        lines += ["## Degraded observations (Fig. 4a): trained on clean 64-point clouds, evaluated degraded\n",
+                  "| degradation | CDP3 success % (mean ± std over seeds) | DP3 | CDP3 / its clean | DP3 / its clean |",
+                  "|---|---|---|---|---|"]
+        curves = {}
+        for kind in ("cdp", "dp"):
+            for name, _ in DEGRADATIONS:
+                xs = [100 * r["degraded"][name]["success"] for r in deg if r["kind"] == kind]
+                if xs:
+                    curves.setdefault(kind, []).append(_stats(xs))
+        for i, (name, _) in enumerate(DEGRADATIONS):
+            cells = []
+            for kind in ("cdp", "dp"):
+                c = curves.get(kind)
+                cells.append(f"{c[i][0]:.0f} ± {c[i][1]:.0f}" if c else "-")
+            ratios = []
+            for kind in ("cdp", "dp"):
+                c = curves.get(kind)
+                ratios.append(f"{c[i][0] / c[0][0]:.2f}" if c and c[0][0] > 0 else "-")
+            lines.append(f"| {name} | {cells[0]} | {cells[1]} | {ratios[0]} | {ratios[1]} |")
+        fig, ax = plt.subplots(figsize=(8, 3.5))
+        names = [n for n, _ in DEGRADATIONS]
+        for kind, label in (("cdp", "CDP3"), ("dp", "DP3")):
+            if kind in curves:
+                ax.errorbar(range(len(names)), [m for m, _ in curves[kind]], yerr=[s for _, s in curves[kind]],
+                            marker="o", capsize=3, label=label)
+        ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=7)
+        ax.set_ylabel("success %")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(RESULTS / f"{name}_degraded.png", dpi=120)
+        lines.append(f"\n![degraded]({name}_degraded.png)\n")
+    # 3. ablations
+    abl = [r for r in rs if r["study"] == "ablation"]
+    if abl:
+        lines += ["## Ablations on Lift Barrier (CDP3, 128 points)\n",
+                  "| ablation | setting | success % (per seed) | paper |", "|---|---|---|---|"]
+        for title, rows in ABLATIONS.items():
+            for label, changes, paper in rows:
+                xs = [100 * r["score"] for r in abl if r["changes"] == changes]
+                if xs:
+                    lines.append(f"| {title} | {label} | {', '.join(f'{x:.0f}' for x in xs)} | {paper} |")
+        lines.append("")
+    # costs
+    if rs:
+        lines += ["## What it cost\n", "| study | runs | train s / run | eval episodes / min, by obs |",
+                  "|---|---|---|---|"]
+        for study in ("table", "degraded", "ablation"):
+            s = [r for r in rs if r["study"] == study]
+            if not s:
+                continue
+            rates = {}
+            for r in s:
+                for e in r["evals"] + list(r.get("degraded", {}).values()):
+                    eps, sec = rates.get(r["obs"], (0, 0.0))
+                    rates[r["obs"]] = (eps + e["episodes"], sec + e["seconds"])
+            per = "; ".join(f"{o}: {60 * n / max(t, 1e-9):.1f}" for o, (n, t) in rates.items())
+            lines.append(f"| {study} | {len(s)} | {sum(r['train_seconds'] for r in s) / len(s):.0f} | {per} |")
+    text = "\n".join(lines) + "\n"
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / f"{name}.md").write_text(text)
+    print(text)
+    return text
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("command", choices=("table", "degraded", "ablations", "report", "calibrate"))
+    p.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
+    p.add_argument("--tasks", nargs="*", default=list(TASKS), choices=TASKS)
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--demos", type=int, default=20)
+    p.add_argument("--evals", type=int, default=2)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--eval-envs", type=int, default=2)
+    p.add_argument("--width", type=int, default=64)
+    p.add_argument("--layers", type=int, default=2)
+    p.add_argument("--work", type=Path, default=Path("outputs/robofactory"))
+    p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
+    args = p.parse_args()
+    if args.quick:
+        args.seeds, args.tasks, args.steps, args.demos, args.evals, args.episodes, args.eval_envs = \
+            [0], ["lift-barrier"], 2, 1, 1, 1, 1
+        args.width, args.layers = 32, 1
+        args.work = args.work.parent / "robofactory_quick"
+    torch.set_num_threads(2)
+    name = "robofactory_quick" if args.quick else "robofactory"
+    record = RESULTS / f"{name}_runs.json"
+    runs = json.loads(record.read_text()) if record.exists() else {}
+    if args.command == "calibrate":
+        args.seeds = args.seeds[:1]
+        for obs in ("point_cloud", "pixels"):
+            t0 = time.time()
+            r = train_and_evaluate("calibrate", "lift-barrier", obs, 128, "cdp", args.seeds[0], args)
+            print(f"{obs}: train {r['train_seconds']} s for {args.steps} steps, evals "
+                  f"{[e['seconds'] for e in r['evals']]} s for {args.episodes} episodes each, total "
+                  f"{time.time() - t0:.0f} s; score {r['score']:.2f}", flush=True)
+        return
+    if args.command != "report":
+        for study, task, obs, points, kind, seed, changes, degraded in _plan(args):
+            probe = {"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed,
+                     "steps": args.steps, "changes": changes}
+            if _key(probe) in runs:
+                continue
+            r = train_and_evaluate(study, task, obs, points, kind, seed, args, changes, degraded)
+            runs[_key(r)] = r
+            RESULTS.mkdir(parents=True, exist_ok=True)
+            tmp = record.with_suffix(".tmp")
+            tmp.write_text(json.dumps(runs, indent=1))
+            tmp.replace(record)  # atomic: a killed run never leaves half a record
+            print(_key(r), f"score {r['score']:.2f}", flush=True)
+    report(runs, args, name)
+
+if __name__ == "__main__":
+    main()
