@@ -101,11 +101,13 @@ def run_module(module: TensorDictModuleBase, env: dict) -> dict:
         tensor([2., 2.])
     """
     if isinstance(module, TensorDictSequential):
-        for part in module._modules["module"]._modules.values():  # (ModuleDict or ModuleList) no __getattr__
+        for part in module._modules["module"]._modules.values():  # a ModuleDict or ModuleList
             run_module(part, env)
         return env
     if type(module) is TensorDictModule:
-        fn = module._modules["module"]
+        fn = module._modules.get("module")  # an nn.Module, read without nn.Module.__getattr__
+        if fn is None:
+            fn = module.module  # a plain callable
         try:
             if module._kwargs is not None:
                 out = fn(**{kw: env[k] for kw, k in zip(module._kwargs, module.in_keys)})
