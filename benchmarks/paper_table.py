@@ -43,41 +43,49 @@ def model_config(policy: str) -> dict:
     return cfg
 
 
-def dataset(root: Path, task: str, obs: str, args) -> DemoDataset:
-    path = root / f"{task}-{obs}"
-    if not (path / "meta.json").exists():
+def run_key(task, obs, kind, seed) -> str:
+    """Seed 0's key has no suffix: the runs recorded before seeds varied are seed 0's."""
+    return f"{task}/{obs}/{kind}" + (f"/seed{seed}" if seed else "")
+
+
+def dataset(root: Path, task: str, obs: str, args, seed: int = 0) -> DemoDataset:
+    path = root / (f"{task}-{obs}" + (f"-seed{seed}" if seed else ""))
+    if not (path / "meta.json").exists() or DemoDataset.load(path).n_episodes < args.demos:
         kw = {"num_points": args.num_points} if obs == "point_cloud" else {}
-        collect_demos(f"metaworld/{task}", obs, episodes=args.demos, seed=0, max_steps=args.max_steps, out=path,
+        collect_demos(f"metaworld/{task}", obs, episodes=args.demos, seed=seed, max_steps=args.max_steps, out=path,
                       progress=False, **kw)
     return DemoDataset.load(path)
 
 
-def run_one(task, obs, policy_kind, ds, args, work: Path) -> dict:
-    torch.manual_seed(0)
+def run_one(task, obs, policy_kind, ds, args, work: Path, seed: int = 0) -> dict:
+    """A seed varies the demonstrations (``dataset``), the training and the evaluation episodes together."""
+    torch.manual_seed(seed)
     policy = _build_policy(ds, model_config(policy_kind), policy_kind)
     tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
-                       ema_max=0.999, seed=0, checkpoint_every=args.steps, log_every=100)
+                       ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
     env_kwargs = ds.meta.get("env_kwargs", {})
     evals = []
 
     def eval_fn(p):
         r = evaluate(p, f"metaworld/{task}", obs, episodes=args.eval_episodes, max_steps=args.max_steps,
-                     env_kwargs=env_kwargs)
+                     seed=100_000 + 1000 * seed, env_kwargs=env_kwargs)
         evals.append(r["success_rate"])
         return r
 
-    trainer = Trainer(policy, ds, tcfg, work / f"{task}-{obs}-{policy_kind}", progress=False)
+    trainer = Trainer(policy, ds, tcfg, work / f"{task}-{obs}-{policy_kind}" + (f"-seed{seed}" if seed else ""),
+                      progress=False)
     t0 = time.time()
     for k in range(1, args.evals + 1):
         trainer.fit(steps=args.steps * k // args.evals - trainer.step)
         eval_fn(trainer.ema.model)
     trainer.save()
     best = sorted(evals, reverse=True)[: args.best]
-    out = {"task": task, "obs": obs, "policy": policy_kind, "evals": evals, "score": sum(best) / len(best),
+    out = {"task": task, "obs": obs, "policy": policy_kind, "seed": seed, "evals": evals, "score": sum(best) / len(best),
            "seconds": round(time.time() - t0), "final_loss": sum(trainer.history[-50:]) / 50}
     if obs == "point_cloud" and task in NOISE_TASKS:
         out["noise"] = {str(n): evaluate(trainer.ema.model, f"metaworld/{task}", obs, episodes=args.eval_episodes,
-                                         max_steps=args.max_steps, noise=n, env_kwargs=env_kwargs)["success_rate"]
+                                         max_steps=args.max_steps, noise=n, seed=100_000 + 1000 * seed,
+                                         env_kwargs=env_kwargs)["success_rate"]
                         for n in NOISE_LEVELS}
     return out
 
@@ -95,6 +103,8 @@ def main():
     p.add_argument("--best", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--tasks", nargs="*", default=list(TASKS))
+    p.add_argument("--seeds", type=int, nargs="*", default=[0], help="each seed varies the demonstrations, training "
+                   "and evaluation together; the table gives the mean and spread over the seeds run")
     p.add_argument("--obs", nargs="*", default=["state", "point_cloud"], choices=["state", "point_cloud"])
     p.add_argument("--name", default="paper_table", help="results/<name>.md and <name>_runs.json: another budget, "
                    "another name")
@@ -111,17 +121,20 @@ def main():
     runs = json.loads(record.read_text()) if record.exists() else {}
     if args.report_only:
         return report(runs, args, name)
-    for task in args.tasks:
-        for obs in args.obs:
-            ds = dataset(args.work / "data", task, obs, args)
-            for kind in ("cdp", "dp"):
-                key = f"{task}/{obs}/{kind}"
-                if key in runs:
+    for seed in args.seeds:
+        for task in args.tasks:
+            for obs in args.obs:
+                if all(run_key(task, obs, kind, seed) in runs for kind in ("cdp", "dp")):
                     continue
-                runs[key] = run_one(task, obs, kind, ds, args, args.work)
-                RESULTS.mkdir(parents=True, exist_ok=True)
-                record.write_text(json.dumps(runs, indent=2))
-                print(key, runs[key], flush=True)
+                ds = dataset(args.work / "data", task, obs, args, seed)
+                for kind in ("cdp", "dp"):
+                    key = run_key(task, obs, kind, seed)
+                    if key in runs:
+                        continue
+                    runs[key] = run_one(task, obs, kind, ds, args, args.work, seed)
+                    RESULTS.mkdir(parents=True, exist_ok=True)
+                    record.write_text(json.dumps(runs, indent=2))
+                    print(key, runs[key], flush=True)
     report(runs, args, name)
 
 
@@ -148,15 +161,24 @@ def noise_goal(runs) -> list[str]:
 
 
 def report(runs, args, name):
+    def seeds(task, obs, kind):
+        return [runs[k] for k in sorted(runs) if k == f"{task}/{obs}/{kind}" or k.startswith(f"{task}/{obs}/{kind}/seed")]
+
     def score(task, obs, kind):
-        r = runs.get(f"{task}/{obs}/{kind}")
-        return None if r is None else 100 * r["score"]
+        rs = seeds(task, obs, kind)
+        return None if not rs else 100 * sum(r["score"] for r in rs) / len(rs)
 
     def cell(task, obs, kind):
-        r = runs.get(f"{task}/{obs}/{kind}")
-        if r is None:
+        rs = seeds(task, obs, kind)
+        if not rs:
             return "-"
-        return f"{100 * r['score']:.0f} ({100 * min(r['evals']):.0f}-{100 * max(r['evals']):.0f})"
+        if len(rs) == 1:
+            r = rs[0]
+            return f"{100 * r['score']:.0f} ({100 * min(r['evals']):.0f}-{100 * max(r['evals']):.0f})"
+        xs = [100 * r["score"] for r in rs]
+        m = sum(xs) / len(xs)
+        sd = (sum((x - m) ** 2 for x in xs) / (len(xs) - 1)) ** 0.5
+        return f"{m:.0f} ± {sd:.0f} ({', '.join(f'{x:.0f}' for x in xs)})"
 
     lines = ["# MetaWorld: CDP vs DP, CDP3 vs DP3 (CPU scale)\n", header(),
              f"- budget: {args.demos} expert demos per task, episodes of {args.max_steps} steps; model width 128, "
@@ -169,7 +191,8 @@ def report(runs, args, name):
              "`--report-only` with the same arguments rewrites this table from "
              f"[{name}_runs.json]({name}_runs.json)",
              f"- protocol: {args.eval_episodes} episodes at {args.evals} checkpoints, mean of the best {args.best} "
-             "(in brackets: the lowest and highest checkpoint); one training seed (0); success in %. With "
+             "(in brackets: the lowest and highest checkpoint; with several seeds: mean ± std over seeds, "
+             "then each seed's score); success in %. With "
              f"{args.best * args.eval_episodes} episodes a score's binomial standard error is up to "
              f"{100 * (0.25 / (args.best * args.eval_episodes)) ** 0.5:.0f} points\n",
              "| task | CDP | DP | paper CDP / DP | CDP3 | DP3 | paper CDP3 / DP3 |", "|---|---|---|---|---|---|---|"]
@@ -183,7 +206,7 @@ def report(runs, args, name):
         lines.append(f"| {task} | {cell(task, 'state', 'cdp')} | {cell(task, 'state', 'dp')} | {pc} / {pd} | "
                      f"{cell(task, 'point_cloud', 'cdp')} | {cell(task, 'point_cloud', 'dp')} | {pc3} / {pd3} |")
     done = len(runs)
-    total = 2 * len(args.obs) * len(args.tasks)
+    total = 2 * len(args.obs) * len(args.tasks) * len(args.seeds)
     n = len(args.tasks)
     claims = ([f"CDP >= DP on {wins['state']} of {n} tasks (goal: 3 of 4)"] if "state" in args.obs else []) + \
              ([f"CDP3 >= DP3 on {wins['point_cloud']} of {n}"] if "point_cloud" in args.obs else [])
