@@ -269,3 +269,23 @@ def test_the_cli_trains_and_evaluates_a_film_full_causal_policy(reach_data, tmp_
     assert cli(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--episodes", "1", "--max-steps", "20",
                 "--json", str(tmp_path / "eval.json"), "--quiet"]) == 0
     assert (tmp_path / "eval.json").exists()
+
+
+def test_evaluate_in_parallel_envs_runs_each_envs_share_of_episodes(small_config):
+    """Evaluation in a ParallelEnv: each env runs its share; shutting the collector down closes the env once."""
+    from cdp.envs import make_env
+    from cdp.evaluate import evaluate
+
+    env = make_env("metaworld/reach", obs="state")
+    policy = CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, small_config, seed=0)
+    env.close()
+    r = evaluate(policy, "metaworld/reach", "state", episodes=4, max_steps=12, n_envs=2)
+    assert r["episodes"] == 4 and r["mean_length"] == 12
+    env = make_env("metaworld/reach", obs="point_cloud", num_points=64)
+    cloud_policy = CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, small_config, seed=0)
+    env.close()
+    r = evaluate(cloud_policy, "metaworld/reach", "point_cloud", episodes=1, max_steps=5, occlusion=0.5, dropout=0.2,
+                 env_kwargs={"num_points": 64})
+    assert r["episodes"] == 1
+    with pytest.raises(ValueError, match="degrade point clouds"):
+        evaluate(policy, "metaworld/reach", "state", episodes=1, max_steps=5, dropout=0.5)

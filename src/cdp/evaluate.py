@@ -95,9 +95,10 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
             if all(len(d) >= quota for d in done_eps):
                 break
     finally:
-        collector.shutdown()
+        collector.shutdown()  # may close the env already (a ParallelEnv), which closing twice would refuse
         bar.close()
-        env.close()
+        if not getattr(env, "is_closed", False):
+            env.close()
         policy.train(was_training)
     eps = [e for d in done_eps for e in d][:episodes] if n_envs == 1 else [e for d in done_eps for e in d]
     out = {
