@@ -102,7 +102,17 @@ def _refill(obs, keep):
     return flat.gather(1, idx[..., None].expand(-1, -1, C)).reshape(*lead, N, C)
 
 
-class DropPoints(_ObservationDegradation):
+class _PointLoss(_ObservationDegradation):
+    """A degradation that loses a ``fraction`` of a point cloud's points (``_refill`` keeps the shape)."""
+
+    def __init__(self, key, fraction: float, seed: int | None = None):
+        super().__init__(key, seed)
+        if not 0.0 <= fraction < 1.0:
+            raise ValueError(f"{type(self).__name__}({key!r}): fraction must lie in [0, 1), got {fraction}")
+        self.fraction = float(fraction)
+
+
+class DropPoints(_PointLoss):
     """Sensor dropout: each point of a cloud is lost with probability ``fraction`` (the shape is kept by
     repeating the points that remain).
 
@@ -115,18 +125,12 @@ class DropPoints(_ObservationDegradation):
         (torch.Size([64, 3]), True)
     """
 
-    def __init__(self, key, fraction: float, seed: int | None = None):
-        super().__init__(key, seed)
-        if not 0.0 <= fraction < 1.0:
-            raise ValueError(f"DropPoints({key!r}): fraction must lie in [0, 1), got {fraction}")
-        self.fraction = float(fraction)
-
     def _apply_transform(self, obs):
         keep = torch.rand(obs.shape[:-1], generator=self.generator).to(obs.device) >= self.fraction
         return _refill(obs, keep)
 
 
-class OccludePoints(_ObservationDegradation):
+class OccludePoints(_PointLoss):
     """Occlusion: the ``fraction`` of a cloud's points lying furthest along a random horizontal direction are
     hidden, as by an object between the camera and that side of the scene (the shape is kept by repeating
     the visible points). A new direction for every observation.
@@ -139,12 +143,6 @@ class OccludePoints(_ObservationDegradation):
         >>> out.shape, out.unique(dim=0).shape[0] <= 64
         (torch.Size([128, 3]), True)
     """
-
-    def __init__(self, key, fraction: float, seed: int | None = None):
-        super().__init__(key, seed)
-        if not 0.0 <= fraction < 1.0:
-            raise ValueError(f"OccludePoints({key!r}): fraction must lie in [0, 1), got {fraction}")
-        self.fraction = float(fraction)
 
     def _apply_transform(self, obs):
         lead, N = obs.shape[:-2], obs.shape[-2]

@@ -171,12 +171,7 @@ def cta_mask(history_mask: torch.Tensor, n_targets: int, chunk: int, n_cached: i
     same_chunk = (q_slot[:, None] // chunk) == (k_slot[None, :] // chunk)       # (Lq, L)
     is_self = q_slot[:, None] == k_slot[None, :]                                # (Lq, L)
     hist_hist = (same_chunk & history_mask[:, None, :]) | is_self               # (B, Lq, L)
-    hist_tgt = torch.zeros(B, L - n_cached, n_targets, dtype=torch.bool, device=device)
-    tgt_hist = history_mask[:, None, :].expand(B, n_targets, L)                 # (B, M, L)
-    tgt_tgt = torch.ones(B, n_targets, n_targets, dtype=torch.bool, device=device)
-    top = torch.cat([hist_hist, hist_tgt], dim=2)                               # (B, Lq, L+M)
-    bottom = torch.cat([tgt_hist, tgt_tgt], dim=2)                              # (B, M, L+M)
-    return torch.cat([top, bottom], dim=1)                                      # (B, Lq+M, L+M)
+    return _with_targets(hist_hist, history_mask, n_targets)
 
 
 def full_causal_mask(history_mask: torch.Tensor, n_targets: int, n_cached: int = 0) -> torch.Tensor:
@@ -203,7 +198,13 @@ def full_causal_mask(history_mask: torch.Tensor, n_targets: int, n_cached: int =
     earlier = k_slot[None, :] <= q_slot[:, None]                                # (Lq, L)
     is_self = q_slot[:, None] == k_slot[None, :]                                # (Lq, L)
     hist_hist = (earlier & history_mask[:, None, :]) | is_self                  # (B, Lq, L)
-    hist_tgt = torch.zeros(B, L - n_cached, n_targets, dtype=torch.bool, device=device)
+    return _with_targets(hist_hist, history_mask, n_targets)
+
+
+def _with_targets(hist_hist, history_mask, n_targets):
+    """The whole mask from its history rows: history never sees targets; targets see valid history and each other."""
+    (B, Lq, L), device = hist_hist.shape, hist_hist.device
+    hist_tgt = torch.zeros(B, Lq, n_targets, dtype=torch.bool, device=device)
     tgt_hist = history_mask[:, None, :].expand(B, n_targets, L)                 # (B, M, L)
     tgt_tgt = torch.ones(B, n_targets, n_targets, dtype=torch.bool, device=device)
     top = torch.cat([hist_hist, hist_tgt], dim=2)                               # (B, Lq, L+M)
@@ -698,7 +699,8 @@ class CausalActionTransformer(nn.Module):
             run_module(self.mask, env)                                        # (B, n_hist + M, L + M)
         else:
             env[MASK] = mask
-        empty = env[TARGETS].new_zeros(B, cfg.n_heads, 0, cfg.d_head)         # (B, H, 0, d)
+        if past_kv is None:
+            empty = env[TARGETS].new_zeros(B, cfg.n_heads, 0, cfg.d_head)     # (B, H, 0, d)
         new_kv = []
         for i, block in enumerate(self.blocks):
             env[TARGET_MEMORY] = target_memory[i]
