@@ -155,3 +155,43 @@ def test_env_mismatch_is_caught_when_actor_meets_env(config):
     with pytest.raises(KeyError, match="make_tensordict_primer"):
         actor(env.reset())
 
+
+
+def test_state_holds_only_what_the_next_ar_step_reads(policy, config):
+    """The cache keeps the L - n_valid slots the next AR step reads and chunk_obs only the uncached chunks."""
+    actor = CDPActor(policy)
+    L, c, nv = config.history, config.chunk, config.n_valid
+    specs = actor.state_specs()
+    assert specs["kv_cache"].shape == (config.n_layers, 2, config.n_heads, L - nv, config.d_head)
+    assert specs["chunk_obs"].shape == (nv // c, policy.n_tokens, config.d_model)
+    assert CDPActor(policy, use_cache=False).state_specs()["chunk_obs"].shape[0] == L // c
+    data = collect(batched("serial"), actor, frames=3 * 20)
+    state = data.select("cdp", ("next", "cdp"))
+    assert state.bytes() / data.numel() == actor.bytes_per_frame()
+
+
+def test_torchrl_compact_obs_still_zeroes_a_policys_next_state(policy):
+    """TorchRL 0.14.1: ``Collector(compact_obs=True)`` drops ("next", state) from each step but re-adds the
+    policy's ("next", ...) out_keys to its buffer, which then stay zeros (and keep their memory). So the
+    actor's state is stored twice a frame; this test fails the day TorchRL fixes it (then recommend it)."""
+    data = collect(batched("serial"), CDPActor(policy), frames=3 * 10, compact_obs=True)
+    assert ("next", "cdp", "step") in data.keys(True)
+    assert (data["next", "cdp", "step"] == 0).all() and (data["cdp", "step"] > 0).any()
+
+
+def test_state_is_kept_in_the_dtype_the_step_computes_in(policy, config):
+    fp32 = CDPActor(policy)
+    assert fp32.state_dtype == policy.sampler.compute_dtype == torch.float32
+    import copy
+    assert CDPActor(copy.deepcopy(policy).to(torch.bfloat16)).state_dtype == torch.bfloat16  # the weights' dtype
+    actor = CDPActor(policy, cache_dtype=torch.bfloat16)
+    specs = actor.state_specs()
+    assert specs["kv_cache"].dtype == specs["chunk_obs"].dtype == torch.bfloat16
+    assert specs["action_history"].dtype == torch.float32  # the history is what the actor executed, exactly
+    assert actor.bytes_per_frame() < 0.6 * fp32.bytes_per_frame()
+    a = collect(SerialEnv(2, [make_pendulum] * 2), actor, frames=2 * 12)
+    b = collect(SerialEnv(2, [make_pendulum] * 2), fp32, frames=2 * 12)
+    assert a["next", "cdp", "kv_cache"].dtype == torch.bfloat16
+    assert a["next", "cdp", "kv_cache"][:, -1].abs().sum() > 0  # written after the AR steps
+    # Same noise, history and observations: a bf16 cache moves the actions by bf16 rounding only.
+    torch.testing.assert_close(a["action"], b["action"], atol=0.05, rtol=0)

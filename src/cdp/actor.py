@@ -15,10 +15,17 @@ One env step, per env:
 - at a chunk boundary (``step % chunk == 0``) the current observation's
   tokens become the observation of the history chunk that starts now;
 - if the queue is empty (``step % n_valid == 0``) an AR step runs, for those
-  envs only: the K/V cache drops its oldest ``n_valid`` slots, the chunks
-  executed since the last AR step are computed in the first denoising step,
-  and the ``n_valid`` new actions fill the queue;
+  envs only: the chunks executed since the last AR step are computed in the
+  first denoising step, beside the K/V cache of the older ones, and the
+  ``n_valid`` new actions fill the queue;
 - the first queued action is executed and appended to the history.
+
+The state holds only what the next AR step reads (see ``docs/design.md``,
+"Actor state"): the K/V of the ``L - n_valid`` history slots that stay in
+the window, and the observation tokens of the chunks not cached yet, both
+in the dtype the step computes in. At the default size that is ~100 KB an
+env in bfloat16 (~200 KB in float32), stored once per collected frame with
+``Collector(compact_obs=True)``, which keeps the root copy only.
 """
 from __future__ import annotations
 
@@ -67,6 +74,16 @@ class _CDPPrimer(TensorDictPrimer):
                                  f"the policy expects {list(self._obs_shapes[key])}")
         return super().transform_output_spec(output_spec)
 
+    def _inv_call(self, tensordict):
+        # The env never reads the actor's state: keep it out of the step the base env takes. A batched env
+        # indexes every key of its input once per worker, and with the state's keys that cost 40 % of a
+        # collector's frames/s at no model compute (benchmarks/collector.py).
+        tensordict = super()._inv_call(tensordict).exclude("cdp", ("next", "cdp"))
+        nxt = tensordict.get("next", None)
+        if nxt is not None and nxt.is_empty():  # a ParallelEnv refuses an empty "next"
+            tensordict = tensordict.exclude("next")
+        return tensordict
+
     def transform_input_spec(self, input_spec):
         action_spec = input_spec["full_action_spec"]
         if "action" not in action_spec.keys():
@@ -89,18 +106,25 @@ class CDPActor(TensorDictModuleBase):
             default, ``None``, caches exactly then, and recomputes for a mask
             whose cache would go stale (``temporal_mask="causal"``);
             ``True`` with such a mask caches anyway, as an approximation.
-        cache_dtype: dtype of the stored cache (``torch.bfloat16`` halves
-            its memory per collected frame, at the cost of exactness).
+        cache_dtype: dtype of the stored cache and chunk tokens. The
+            default, ``None``, is the dtype the policy's step computes in
+            (``policy.sampler.compute_dtype``, read when the primer is made:
+            bfloat16 after ``optimize_for_inference(torch.bfloat16)``), which
+            loses nothing the step keeps; ``torch.bfloat16`` under a float32
+            step halves the state at the cost of exactness.
         check_finite: refuse a NaN or infinite observation with an error that
             names the key and the env, before any state is written (one host
             sync a step); the actor also never writes a non-finite action into
             its history or cache. ``False`` skips the observation check.
 
-    State keys (per env, all under ``"cdp"``): ``action_history`` [L, A]
+    State keys (per env, all under ``"cdp"``), with ``n_new = min(n_valid, L)``
+    the history slots each AR step computes: ``action_history`` [L, A]
     normalised executed actions; ``history_mask`` [L]; ``chunk_obs``
-    [L/c, T_mem, D] each history chunk's observation tokens; ``kv_cache``
-    [layers, 2, H, L, d_head]; ``action_queue`` [n_valid, A], the current
-    chunk (entries ``step % n_valid`` onwards not executed yet); ``step`` [1].
+    [n_new/c, T_mem, D] the observation tokens of the newest chunks, the
+    ones not in the cache (all ``L/c`` chunks without a cache);
+    ``kv_cache`` [layers, 2, H, L - n_new, d_head], the K/V of the slots
+    the next AR step keeps; ``action_queue`` [n_valid, A], the current chunk
+    (entries ``step % n_valid`` onwards not executed yet); ``step`` [1].
 
     Deterministic actions: under ``set_exploration_type(DETERMINISTIC)``
     each AR step starts from zero noise (see
@@ -136,6 +160,9 @@ class CDPActor(TensorDictModuleBase):
         self.config = policy.config
         self.n_tokens = policy.n_tokens
         self.state_keys = [k for k in STATE_KEYS if use_cache or k != "kv_cache"]
+        cfg = policy.config
+        # History slots an AR step computes: those executed since the previous one, the rest come cached.
+        self.n_new = min(cfg.n_valid, cfg.history) if use_cache else cfg.history
         state = [("cdp", k) for k in self.state_keys]
         self.in_keys = [*policy.obs_keys, *state, "is_init"]
         self.out_keys = ["action", *[("next", *k) for k in state]]
@@ -145,30 +172,39 @@ class CDPActor(TensorDictModuleBase):
     # -- specs ---------------------------------------------------------------
     def state_specs(self) -> dict:
         cfg, A = self.config, self.policy.action_dim
-        dtype = self.cache_dtype or torch.float32
+        dtype = self.state_dtype
         specs = {
             "action_history": Unbounded(shape=(cfg.history, A)),
             "history_mask": Unbounded(shape=(cfg.history,), dtype=torch.bool),
-            "chunk_obs": Unbounded(shape=(cfg.n_chunks, self.n_tokens, cfg.d_model)),
-            "kv_cache": Unbounded(shape=(cfg.n_layers, 2, cfg.n_heads, cfg.history, cfg.d_head), dtype=dtype),
+            "chunk_obs": Unbounded(shape=(self.n_new // cfg.chunk, self.n_tokens, cfg.d_model), dtype=dtype),
+            "kv_cache": Unbounded(shape=(cfg.n_layers, 2, cfg.n_heads, cfg.history - self.n_new, cfg.d_head),
+                                  dtype=dtype),
             "action_queue": Unbounded(shape=(cfg.n_valid, A)),
             "step": Unbounded(shape=(1,), dtype=torch.int64),
         }
         return {k: specs[k] for k in self.state_keys}
 
+    @property
+    def state_dtype(self) -> torch.dtype:
+        """dtype of ``kv_cache`` and ``chunk_obs``: ``cache_dtype``, else the policy's compute dtype now."""
+        return self.cache_dtype or self.policy.sampler.compute_dtype
+
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The ``TensorDictPrimer`` that registers the state in the env's specs (zeros at reset).
 
-        Attaching it also checks that the env's observations and action fit the policy.
+        Attaching it also checks that the env's observations and action fit
+        the policy. Make it after ``optimize_for_inference``: the state's
+        dtype is the step's (:attr:`state_dtype`) at this call.
         """
         primers = Composite({"cdp": Composite(self.state_specs())})
         return _CDPPrimer(primers, self.policy.obs_keys, self.policy.obs_shapes, self.config.obs_frames,
                           self.policy.action_dim, expand_specs=True)
 
-    def bytes_per_frame(self) -> int:
-        """Bytes of ``"cdp"`` state one collected frame holds, at the root and under ``"next"``."""
-        one = sum(s.shape.numel() * torch.empty((), dtype=s.dtype).element_size() for s in self.state_specs().values())
-        return 2 * one
+    def bytes_per_frame(self, compact_obs: bool = False) -> int:
+        """Bytes of ``"cdp"`` state one collected frame holds: at the root and under ``"next"``, or at the
+        root only when the collector drops ``"next"``'s copy (``Collector(compact_obs=True)``)."""
+        one = sum(s.shape.numel() * s.dtype.itemsize for s in self.state_specs().values())
+        return one if compact_obs else 2 * one
 
     # -- stepping ------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -213,7 +249,7 @@ class CDPActor(TensorDictModuleBase):
         if cfg.history == 0:
             new["action_history"], new["history_mask"] = hist, mask
         elif obs_tokens is not None:
-            rolled = torch.cat([chunk_obs[:, 1:], obs_tokens[:, None]], dim=1)  # (B, L/c, T_mem, D)
+            rolled = torch.cat([chunk_obs[:, 1:], obs_tokens[:, None].to(chunk_obs.dtype)], dim=1)  # (B, n, T_mem, D)
             new["chunk_obs"] = torch.where(at_chunk[:, None, None, None], rolled, chunk_obs)
         if self.use_cache:
             new["kv_cache"] = kv
@@ -236,12 +272,10 @@ class CDPActor(TensorDictModuleBase):
         def put(x, new):
             return new if idx is None else x.index_copy(0, idx, new)
 
-        past = None
-        if self.use_cache:
-            # The oldest n_valid slots leave the window; the newest are computed in the first step.
-            past = rows(kv)[..., min(cfg.n_valid, cfg.history):, :].to(obs_tokens.dtype)
-        targets, new_kv = sampler.sample(rows(obs_tokens), rows(hist), rows(mask), rows(chunk_obs), rows(pos),
-                                         past_kv=past)
+        # The cache holds the slots that stay in the window; the n_new newest are computed in the first step.
+        past = rows(kv) if self.use_cache else None
+        targets, new_kv = sampler.sample(rows(obs_tokens), rows(hist), rows(mask), rows(chunk_obs).to(obs_tokens.dtype),
+                                         rows(pos), past_kv=past)
         bad = ~torch.isfinite(targets).flatten(1).all(1)                      # (B_ar,)
         if bool(bad.any()):  # one sync per AR step; the error leaves every state untouched (out of place)
             rows_bad = bad.nonzero().reshape(-1)
@@ -250,7 +284,8 @@ class CDPActor(TensorDictModuleBase):
                                      "weights or normaliser are not finite (a NaN-trained checkpoint?)")
         queue = put(queue, targets[:, : cfg.n_valid])
         if self.use_cache:
-            kv = put(kv, new_kv.to(kv.dtype))
+            # Keep what the next AR step reads: its window drops the oldest n_valid slots.
+            kv = put(kv, new_kv[..., new_kv.shape[-2] - kv.shape[-2]:, :].to(kv.dtype))
         return queue, kv
 
     def _check_observations(self, flat: TensorDictBase) -> None:
@@ -285,6 +320,5 @@ class CDPActor(TensorDictModuleBase):
         reset = is_init.to(dev).reshape(B)
         if reset.any():
             for key, value in state.items():
-                shape = (B,) + (1,) * (value.dim() - 1)
-                state[key] = torch.where(reset.view(shape), torch.zeros_like(value), value)
+                state[key] = value.masked_fill(reset.view((B,) + (1,) * (value.dim() - 1)), 0)
         return state

@@ -164,6 +164,14 @@ class DiffusionSampler(TensorDictModuleBase):
         self.schedule = NoiseSchedule(config.num_train_timesteps, config.num_inference_steps,
                                       config.prediction_type, config.clip_sample)
         self._compiled = None
+        self._autocast_dtype = None
+
+    @property
+    def compute_dtype(self) -> torch.dtype:
+        """The dtype the denoising step computes in: the compiled step's autocast dtype, else the weights'."""
+        if self._compiled is not None and self._autocast_dtype is not None:
+            return self._autocast_dtype
+        return self.transformer.action_in.weight.dtype
 
     def optimize_for_inference(self, dtype: torch.dtype | None = None) -> "DiffusionSampler":
         """Compile the denoising step for sampling, with the weights frozen in (Inductor ``freezing``).
@@ -218,6 +226,7 @@ class DiffusionSampler(TensorDictModuleBase):
                 yield
 
         self._compiled = (compiled, settings)  # not a submodule: the state dict stays as it was
+        self._autocast_dtype = dtype if autocast else None
         return self
 
     def train(self, mode: bool = True):
@@ -256,10 +265,13 @@ class DiffusionSampler(TensorDictModuleBase):
         Cached: ``past_kv`` (B, layers, 2, H, l, d) holds the K/V of the first
         ``l`` history slots; the remaining ``L - l`` slots are computed once,
         in the first step, alongside the targets (the paper's
-        ``(L-l+M) x (L+M)`` mask) and every later step attends to the full
-        cache. ``kv`` is the K/V of all L slots, for the next AR step (None
-        when uncached). The targets' VACA memory K/V and the masks are
-        computed once per call, not per step.
+        ``(L-l+M) x (L+M)`` mask), and every later step attends to the full
+        cache. ``history_obs_tokens`` may then hold only the ``(L - l)/c``
+        computed chunks. ``kv`` is the K/V of all L slots, for the next AR
+        step (None when uncached), in the dtype the step computes in
+        (:attr:`compute_dtype`): ``past_kv`` may come in any dtype and is
+        cast once, not at every step. The targets' VACA memory K/V and the
+        masks are computed once per call, not per step.
 
         Without ``noise``, the initial noise is drawn from N(0, I), or is zero
         under ``set_exploration_type(DETERMINISTIC)`` (see :func:`initial_noise`).
@@ -291,6 +303,7 @@ class DiffusionSampler(TensorDictModuleBase):
         else:
             first_mask = net.attention_mask(history_mask, history[:, L - n_new:], noise)
             mask = net.attention_mask(history_mask, history[:, :0], noise)
+        n_obs = history_obs_tokens.shape[1]  # all L/c chunks, or (cached) only the newest n_new/c ones
         empty_hist = history[:, :0]
         empty_obs = history_obs_tokens[:, :0]
         with settings():
@@ -300,9 +313,10 @@ class DiffusionSampler(TensorDictModuleBase):
                                    step, None, memory[i], mask, False)
                 elif i == 0:
                     x, new = denoise(x, a_t[i], a_prev[i], obs_tokens, history[:, L - n_new:], history_mask,
-                                     history_obs_tokens[:, (L - n_new) // cfg.chunk:], step, past_kv, memory[i],
+                                     history_obs_tokens[:, n_obs - n_new // cfg.chunk:], step, past_kv, memory[i],
                                      first_mask, True)
-                    kv = torch.cat([past_kv, new], dim=-2)                    # (B, layers, 2, H, L, d)
+                    # In the step's dtype from here on: later steps read the cache as they compute, with no cast.
+                    kv = torch.cat([past_kv.to(new.dtype), new], dim=-2)      # (B, layers, 2, H, L, d)
                 else:
                     x, _ = denoise(x, a_t[i], a_prev[i], obs_tokens, empty_hist, history_mask, empty_obs, step, kv,
                                    memory[i], mask, False)
