@@ -189,7 +189,11 @@ class DiffusionSampler(TensorDictModuleBase):
         (``max_autotune``): at a few rows oneDNN's bfloat16 linear has a
         fixed cost of ~30 us a call, the template's AMX micro-kernel 4-15 us,
         which makes the AR step 1.5x faster than float32's (float32 keeps
-        MKL, which the template does not beat).
+        MKL, which the template does not beat). On a CPU the graph runs
+        through Inductor's C++ wrapper (no Python between kernels). Each
+        denoising step is one call of the compiled graph: all K steps in
+        one graph gave 0-6 % more for 3-6x the compile time
+        (``benchmarks/results/one_graph.md``).
 
         The first call of each new input shape compiles (tens of seconds,
         about a minute more with autotuning); every batch size is a shape of
@@ -211,7 +215,9 @@ class DiffusionSampler(TensorDictModuleBase):
                                  options={"guard_filter_fn": _identity_guards})
         device = self.schedule.alphas_cumprod.device.type  # a buffer: it moves with the module
         autocast = dtype in (torch.bfloat16, torch.float16)
-        inductor = {"freezing": True}
+        # On a CPU, Inductor's C++ wrapper calls the step's ~200 kernels from C++ instead of Python:
+        # 10-16 % off a cached AR step at the official size, for ~40 % more compile time (one_graph.md).
+        inductor = {"freezing": True, "cpp_wrapper": device == "cpu"}
         if device == "cpu" and (autocast or any(p.dtype in (torch.bfloat16, torch.float16)
                                                 for p in self.parameters())):
             inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN",
@@ -222,9 +228,10 @@ class DiffusionSampler(TensorDictModuleBase):
             # Inductor reads its config while it compiles, which happens inside the first call of a shape;
             # ``torch.compile(options=...)`` does not reach that stage (freezing would silently stay off).
             # ``sample`` enters this once per call, not per denoising step: a patch costs 15-30 us.
-            with torch._inductor.config.patch(**inductor), torch.autocast(device, dtype, enabled=autocast):
+            with torch._inductor.config.patch(**self._inductor), torch.autocast(device, dtype, enabled=autocast):
                 yield
 
+        self._inductor = inductor  # read at the first call of each shape, when Inductor compiles
         self._compiled = (compiled, settings)  # not a submodule: the state dict stays as it was
         self._autocast_dtype = dtype if autocast else None
         return self
