@@ -136,8 +136,9 @@ class CausalDiffusionPolicy(TensorDictSequential):
         For deployment and evaluation, after training: about 1.5x faster
         AR steps at batch 1 on a CPU, 2.3x with ``dtype=torch.bfloat16`` on
         a CPU with AMX (``benchmarks/results/kv_cache.md``), with the policy,
-        the actor and their tensors still float32; each new batch size
-        compiles once.
+        its inputs and outputs still float32; an actor made afterwards keeps
+        its K/V cache and chunk tokens in the step's bfloat16 (half the
+        state per frame). Each new batch size compiles once.
         """
         self.eval()
         self.sampler.optimize_for_inference(dtype)
