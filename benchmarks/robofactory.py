@@ -74,15 +74,26 @@ def model_config(kind: str, args, **changes) -> dict:
     return cfg
 
 
+# RoboFactory's own episode lengths (its envs' max_episode_steps), for demonstrations and evaluation alike.
+# Place Food's expert needs them: 0 of 65 episodes succeeded when cut at 200 steps.
+EPISODE_STEPS = {"lift-barrier": 250, "place-food": 300}
+
+
+def episode_cap(task: str) -> int:
+    return EPISODE_STEPS[task]
+
+
 def dataset(task: str, obs: str, points: int, seed: int, args):
     from cdp.data import DemoDataset, collect_demos
 
-    name = f"{task}-{obs}{'-' + str(points) if obs == 'point_cloud' else ''}-seed{seed}"
+    cap = episode_cap(task)
+    name = f"{task}-{obs}{'-' + str(points) if obs == 'point_cloud' else ''}-T{cap}-seed{seed}"
     path = args.work / "data" / name
     kw = {"num_points": points} if obs == "point_cloud" else {"image_size": 64}
     # collect_demos resumes: a rerun appends the missing episodes, never rewrites the kept ones.
     if not (path / "meta.json").exists() or DemoDataset.load(path).n_episodes < args.demos:
-        collect_demos(f"robofactory/{task}", obs, episodes=args.demos, seed=seed, out=path, progress=False, **kw)
+        collect_demos(f"robofactory/{task}", obs, episodes=args.demos, seed=seed, max_steps=cap, out=path,
+                      progress=False, **kw)
     return DemoDataset.load(path)
 
 
@@ -91,7 +102,8 @@ def _evaluate(policy, task, obs, points, seed, args, **degrade):
 
     kw = {"num_points": points} if obs == "point_cloud" else {"image_size": 64}
     t0 = time.time()
-    r = evaluate(policy, f"robofactory/{task}", obs, episodes=args.episodes, seed=100_000 + 1000 * seed,
+    r = evaluate(policy, f"robofactory/{task}", obs, episodes=args.episodes, max_steps=episode_cap(task),
+                 seed=100_000 + 1000 * seed,
                  n_envs=args.eval_envs, env_kwargs=kw, **degrade)
     return {"success": r["success_rate"], "episodes": r["episodes"], "seconds": round(time.time() - t0, 1)}
 
@@ -115,6 +127,7 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
         train_s += time.time() - t0
         evals.append(_evaluate(trainer.ema.model, task, obs, points, seed, args))
     out = {"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed, "steps": args.steps,
+           "max_steps": episode_cap(task),
            "changes": changes or {}, "evals": evals, "score": sum(e["success"] for e in evals) / len(evals),
            "train_seconds": round(train_s), "final_loss": sum(trainer.history[-50:]) / max(1, len(trainer.history[-50:])),
            "demos": ds.n_episodes, "frames": len(ds)}
@@ -126,7 +139,9 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
 
 def _key(r) -> str:
     changes = ",".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in sorted(r["changes"].items()))
-    return f"{r['study']}/{r['task']}/{r['obs']}{r['points']}/{r['kind']}/{changes}/seed{r['seed']}/steps{r['steps']}"
+    # Runs of session 5 have no max_steps: they used 200-step episodes, short of the tasks' caps.
+    return (f"{r['study']}/{r['task']}/{r['obs']}{r['points']}/{r['kind']}/{changes}/seed{r['seed']}/steps{r['steps']}"
+            f"/T{r.get('max_steps', 200)}")
 
 
 def _plan(args):
@@ -166,7 +181,9 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rs = [r for r in runs.values() if r["steps"] == args.steps]
+    # Only runs whose episodes had the task's length (earlier ones stopped at 200 steps) are reported.
+    rs = [r for r in runs.values() if r["steps"] == args.steps and r.get("max_steps", 200) == episode_cap(r["task"])]
+    short = [r for r in runs.values() if r["steps"] == args.steps and r not in rs]
     lines = ["# RoboFactory studies at a CPU budget\n", header(),
              f"- command: `python robofactory.py {{table,degraded,ablations}}` with --steps {args.steps} "
              f"--batch-size {args.batch_size} --lr {args.lr} --demos {args.demos} --evals {args.evals} "
@@ -177,6 +194,11 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
              "training and evaluation together.\n",
              f"- score of a run: success over {args.evals} checkpoints x {args.episodes} episodes; per cell the mean "
              "and sample std over seeds, and (in brackets) the binomial standard error of one run's score.\n"]
+    if short:
+        lines.append(f"- not reported: {len(short)} earlier runs whose demonstrations and evaluation episodes stopped "
+                     "at 200 steps, short of the tasks' lengths (" + "; ".join(
+                         f"{r['task']} {r['obs']} {r['kind']} seed {r['seed']}: {100 * r['score']:.0f} %"
+                         for r in short) + "); they stay in the record.\n")
     # 1. Table 1
     table = [r for r in rs if r["study"] == "table"]
     if table:
@@ -300,7 +322,7 @@ def main():
     if args.command != "report":
         for study, task, obs, points, kind, seed, changes, degraded in _plan(args):
             probe = {"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed,
-                     "steps": args.steps, "changes": changes}
+                     "steps": args.steps, "changes": changes, "max_steps": episode_cap(task)}
             if _key(probe) in runs:
                 continue
             r = train_and_evaluate(study, task, obs, points, kind, seed, args, changes, degraded)
