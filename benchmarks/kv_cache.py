@@ -31,6 +31,7 @@ def ar_step(sampler, cfg, B, use_cache, A=4, T_mem=2, dtype=torch.float32):
         with torch.inference_mode():
             sampler.sample(obs, history, mask, chunk_obs, step, noise=noise, past_kv=past if use_cache else None)
 
+    run.inputs = dict(obs=obs, history=history, mask=mask, chunk_obs=chunk_obs, step=step, noise=noise, past=past)
     return run
 
 

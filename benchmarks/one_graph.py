@@ -66,8 +66,7 @@ def variant(cfg, dtype, kind, cpp):
     if kind != "eager":
         sampler.optimize_for_inference(None if dtype == torch.float32 else dtype)
     run = ar_step(sampler, cfg, 1, use_cache=True)
-    args = run.__closure__  # ar_step's inputs, to call the whole loop on the same tensors
-    env = {name: cell.cell_contents for name, cell in zip(run.__code__.co_freevars, args)}
+    env = run.inputs  # ar_step's tensors, so every variant is called on the same ones
     if kind == "one graph":
         sample = whole_loop(sampler)
 

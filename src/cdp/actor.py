@@ -24,8 +24,8 @@ The state holds only what the next AR step reads (see ``docs/design.md``,
 "Actor state"): the K/V of the ``L - n_valid`` history slots that stay in
 the window, and the observation tokens of the chunks not cached yet, both
 in the dtype the step computes in. At the default size that is ~100 KB an
-env in bfloat16 (~200 KB in float32), stored once per collected frame with
-``Collector(compact_obs=True)``, which keeps the root copy only.
+env in bfloat16 (~200 KB in float32); a collected frame holds it twice, at
+the root and under ``"next"``.
 """
 from __future__ import annotations
 
@@ -200,11 +200,9 @@ class CDPActor(TensorDictModuleBase):
         return _CDPPrimer(primers, self.policy.obs_keys, self.policy.obs_shapes, self.config.obs_frames,
                           self.policy.action_dim, expand_specs=True)
 
-    def bytes_per_frame(self, compact_obs: bool = False) -> int:
-        """Bytes of ``"cdp"`` state one collected frame holds: at the root and under ``"next"``, or at the
-        root only when the collector drops ``"next"``'s copy (``Collector(compact_obs=True)``)."""
-        one = sum(s.shape.numel() * s.dtype.itemsize for s in self.state_specs().values())
-        return one if compact_obs else 2 * one
+    def bytes_per_frame(self) -> int:
+        """Bytes of ``"cdp"`` state one collected frame holds, at the root and under ``"next"``."""
+        return 2 * sum(s.shape.numel() * s.dtype.itemsize for s in self.state_specs().values())
 
     # -- stepping ------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
