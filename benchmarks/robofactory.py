@@ -118,7 +118,8 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
     policy = _build_policy(ds, model_config(kind, args, **(changes or {})), kind, seed=seed)
     tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
                        ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
-    run_dir = args.work / "runs" / f"{study}-{task}-{obs}{points if obs == 'point_cloud' else ''}-{kind}-{seed}"
+    run_dir = args.work / "runs" / (f"{study}-{task}-{obs}{points if obs == 'point_cloud' else ''}-{kind}-{seed}"
+                                    f"-T{episode_cap(task)}")
     trainer = Trainer(policy, ds, tcfg, run_dir, progress=False)
     evals, train_s = [], 0.0
     for k in range(1, args.evals + 1):
@@ -131,17 +132,20 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
            "changes": changes or {}, "evals": evals, "score": sum(e["success"] for e in evals) / len(evals),
            "train_seconds": round(train_s), "final_loss": sum(trainer.history[-50:]) / max(1, len(trainer.history[-50:])),
            "demos": ds.n_episodes, "frames": len(ds)}
+    out["eval_envs"] = args.eval_envs
     if degraded:
-        out["degraded"] = {name: _evaluate(trainer.ema.model, task, obs, points, seed, args, **d)
+        # "clean" is the last checkpoint's evaluation already: the same policy on the same episodes.
+        out["degraded"] = {name: evals[-1] if not d else _evaluate(trainer.ema.model, task, obs, points, seed, args, **d)
                            for name, d in DEGRADATIONS}
     return out
 
 
 def _key(r) -> str:
     changes = ",".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in sorted(r["changes"].items()))
-    # Runs of session 5 have no max_steps: they used 200-step episodes, short of the tasks' caps.
+    # Runs of session 5 have no max_steps: they used 200-step episodes, short of the tasks' caps, in 2 envs.
+    # The number of evaluation envs is in the key because it changes which episodes a seed evaluates.
     return (f"{r['study']}/{r['task']}/{r['obs']}{r['points']}/{r['kind']}/{changes}/seed{r['seed']}/steps{r['steps']}"
-            f"/T{r.get('max_steps', 200)}")
+            f"/T{r.get('max_steps', 200)}/E{r.get('eval_envs', 2)}")
 
 
 def _plan(args):
@@ -150,7 +154,7 @@ def _plan(args):
     if args.command == "table":
         for seed in args.seeds:
             for task in args.tasks:
-                for obs in ("point_cloud", "pixels"):
+                for obs in args.obs:
                     for kind in ("cdp", "dp"):
                         plan.append(("table", task, obs, 128, kind, seed, {}, False))
     elif args.command == "degraded":
@@ -182,7 +186,8 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
     import matplotlib.pyplot as plt
 
     # Only runs whose episodes had the task's length (earlier ones stopped at 200 steps) are reported.
-    rs = [r for r in runs.values() if r["steps"] == args.steps and r.get("max_steps", 200) == episode_cap(r["task"])]
+    rs = [r for r in runs.values() if r["steps"] == args.steps and r.get("max_steps", 200) == episode_cap(r["task"])
+          and r.get("eval_envs", 2) == args.eval_envs]
     short = [r for r in runs.values() if r["steps"] == args.steps and r not in rs]
     lines = ["# RoboFactory studies at a CPU budget\n", header(),
              f"- command: `python robofactory.py {{table,degraded,ablations}}` with --steps {args.steps} "
@@ -196,7 +201,7 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
              "and sample std over seeds, and (in brackets) the binomial standard error of one run's score.\n"]
     if short:
         lines.append(f"- not reported: {len(short)} earlier runs whose demonstrations and evaluation episodes stopped "
-                     "at 200 steps, short of the tasks' lengths (" + "; ".join(
+                     "at 200 steps, short of the tasks' lengths, evaluated in 2 envs (" + "; ".join(
                          f"{r['task']} {r['obs']} {r['kind']} seed {r['seed']}: {100 * r['score']:.0f} %"
                          for r in short) + "); they stay in the record.\n")
     # 1. Table 1
@@ -295,7 +300,11 @@ def main():
     p.add_argument("--demos", type=int, default=20)
     p.add_argument("--evals", type=int, default=2)
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--eval-envs", type=int, default=2)
+    p.add_argument("--obs", nargs="*", default=["point_cloud", "pixels"], choices=("point_cloud", "pixels"),
+                   help="Table 1's observation types to run (both by default)")
+    # One env: rendering bounds evaluation on 2 cores, and a ParallelEnv of 2 gave 11.8 env steps/s
+    # against one env's 14.9.
+    p.add_argument("--eval-envs", type=int, default=1)
     p.add_argument("--width", type=int, default=64)
     p.add_argument("--layers", type=int, default=2)
     p.add_argument("--work", type=Path, default=Path("outputs/robofactory"))
@@ -322,7 +331,8 @@ def main():
     if args.command != "report":
         for study, task, obs, points, kind, seed, changes, degraded in _plan(args):
             probe = {"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed,
-                     "steps": args.steps, "changes": changes, "max_steps": episode_cap(task)}
+                     "steps": args.steps, "changes": changes, "max_steps": episode_cap(task),
+                     "eval_envs": args.eval_envs}
             if _key(probe) in runs:
                 continue
             r = train_and_evaluate(study, task, obs, points, kind, seed, args, changes, degraded)

@@ -1,4 +1,4 @@
-"""The transformer's numerics helpers: the compiled Mish and the float32 attention of bfloat16 training."""
+"""The transformer's numerics helpers: the compiled Mish and the written-out attention of bfloat16 training."""
 import torch
 import torch.nn.functional as F
 
@@ -27,18 +27,53 @@ def test_compiled_mish_takes_the_one_exp_form_and_matches_eager():
     assert "exp" in graph and "mish" not in graph
 
 
-def test_bfloat16_training_attention_runs_in_float32():
-    g = torch.Generator().manual_seed(0)
-    q, k, v = (torch.randn(2, 4, 12, 8, generator=g) for _ in range(3))
+def _bf16_leaves(shape_q, shape_kv, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(*shape_q, generator=g)
+    k, v = torch.randn(*shape_kv, generator=g), torch.randn(*shape_kv, generator=g)
+    return [t.bfloat16().requires_grad_() for t in (q, k, v)]
+
+
+def _sdpa_float64(leaves, mask):
+    ref = [t.detach().double().requires_grad_() for t in leaves]
+    y = F.scaled_dot_product_attention(*ref, attn_mask=mask)
+    y.sum().backward()
+    return y, [t.grad for t in ref]
+
+
+def test_bfloat16_training_attention_written_out_matches_sdpa_with_gradients():
+    leaves = _bf16_leaves((2, 4, 12, 8), (2, 4, 12, 8))
     mask = torch.ones(2, 1, 12, 12, dtype=torch.bool).tril()
-    ref = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-    leaves = [t.bfloat16().requires_grad_() for t in (q, k, v)]
+    mask[1, :, 5:, :3] = False  # padded history
     with torch.autocast("cpu", dtype=torch.bfloat16):
         y = _attention(*leaves, mask)
     assert y.dtype == torch.bfloat16
-    # float32 inside: exactly float32 attention on the rounded inputs, rounded once at the end
-    exact = F.scaled_dot_product_attention(*(t.detach().float() for t in leaves), attn_mask=mask).bfloat16()
-    assert torch.equal(y, exact)
-    torch.testing.assert_close(y.float(), ref, atol=3e-2, rtol=0)
     y.float().sum().backward()
-    assert all(t.grad is not None and t.grad.dtype == torch.bfloat16 for t in leaves)
+    ref, grads = _sdpa_float64(leaves, mask)
+    torch.testing.assert_close(y.double(), ref, atol=3e-2, rtol=2e-2)
+    for t, g in zip(leaves, grads):
+        assert t.grad.dtype == torch.bfloat16
+        torch.testing.assert_close(t.grad.double(), g, atol=6e-2, rtol=3e-2)
+
+
+def test_bfloat16_training_attention_to_few_keys_as_broadcast_products(monkeypatch):
+    # VACA's memory (3 tokens) takes the broadcast form inside a compiled graph; here without compiling
+    leaves = _bf16_leaves((8, 4, 5, 16), (8, 4, 3, 16), seed=1)
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = _attention(*leaves)
+    y.float().sum().backward()
+    ref, grads = _sdpa_float64(leaves, None)
+    torch.testing.assert_close(y.double(), ref, atol=3e-2, rtol=2e-2)
+    for t, g in zip(leaves, grads):
+        torch.testing.assert_close(t.grad.double(), g, atol=6e-2, rtol=3e-2)
+
+
+def test_bfloat16_training_attention_dropout_keeps_the_mean():
+    leaves = [t.detach() for t in _bf16_leaves((1, 2, 6, 8), (1, 2, 6, 8), seed=2)]
+    torch.manual_seed(0)
+    with torch.enable_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        clean = _attention(*leaves).float()
+        draws = torch.stack([_attention(*leaves, dropout_p=0.5).float() for _ in range(400)])
+    assert (draws[0] - clean).abs().max() > 0.1  # dropout acts
+    torch.testing.assert_close(draws.mean(0), clean, atol=0.12, rtol=0)

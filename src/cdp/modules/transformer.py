@@ -255,16 +255,29 @@ class FullCausalMask(nn.Module):
 def _attention(q, k, v, mask=None, dropout_p=0.0):
     """Scaled dot-product attention, (N, H, T, d) queries against (N, H, S, d) keys and values.
 
-    Training in bfloat16 on a CPU, the attention itself runs in float32: at
-    these lengths PyTorch's bfloat16 flash-attention backward on CPU is
-    3-6x slower than float32's (forward + backward at batch 64, 40 tokens:
-    25 ms against 7.5), and attention is a small share of the FLOPs.
+    Training in bfloat16 on a CPU, the attention is written out (bfloat16
+    products around a float32 softmax): PyTorch's CPU flash attention is
+    built for long sequences, and at ours (tens of tokens) its bfloat16
+    backward is 3-6x slower than float32's. A compiled training step at the
+    official size, batch 64: 363 ms with flash attention in float32, 312 ms
+    written out, 301 ms with VACA's few keys as broadcast products
+    (``benchmarks/train_throughput.py`` has the profile).
     """
-    if q.dtype == torch.bfloat16 and q.device.type == "cpu" and torch.is_grad_enabled():
-        with torch.autocast("cpu", enabled=False):
-            y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask, dropout_p=dropout_p)
-        return y.to(q.dtype)
-    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout_p)
+    if not (q.dtype == torch.bfloat16 and q.device.type == "cpu" and torch.is_grad_enabled()):
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout_p)
+    q = q * q.shape[-1] ** -0.5
+    few_keys = k.shape[2] <= 4 and torch.compiler.is_compiling()
+    if few_keys:  # VACA's memory: 3 tokens, too few for a batched matmul to pay its way; Inductor fuses these
+        s = (q[:, :, :, None] * k[:, :, None]).sum(-1)                       # (N, H, T, S)
+    else:
+        s = q @ k.transpose(-2, -1)                                           # (N, H, T, S)
+    if mask is not None:
+        s = s.masked_fill(~mask, float("-inf"))                               # (N, H, T, S)
+    a = torch.softmax(s, dim=-1, dtype=torch.float32).to(q.dtype)             # (N, H, T, S)
+    a = F.dropout(a, dropout_p) if dropout_p else a                           # (N, H, T, S)
+    if few_keys:
+        return (a[..., None] * v[:, :, None]).sum(-2)                         # (N, H, T, d)
+    return a @ v                                                              # (N, H, T, d)
 
 
 class CausalTemporalAttention(nn.Module):
