@@ -172,7 +172,7 @@ class TrainConfig:
 
     ``bf16`` trains under bfloat16 autocast and ``compile`` wraps the loss in
     ``torch.compile``; together they are the fast setting (at the official
-    size on 2 CPU cores with AMX: 307 ms a step at batch 64, against 735 in
+    size on 2 CPU cores with AMX: ~300 ms a step at batch 64, against ~780 in
     float32 eager; ``benchmarks/results/train_throughput.md``).
     """
 
