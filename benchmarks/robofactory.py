@@ -267,21 +267,22 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
                 if xs:
                     lines.append(f"| {title} | {label} | {', '.join(f'{x:.0f}' for x in xs)} | {paper} |")
         lines.append("")
-    # costs
+    # costs, per study, observation type and method: CDP's training encodes every history chunk's observation
     if rs:
-        lines += ["## What it cost\n", "| study | runs | train s / run | eval episodes / min, by obs |",
-                  "|---|---|---|---|"]
+        lines += ["## What it cost\n", "| study | obs | method | runs | train s / run (median) | eval episodes / min |",
+                  "|---|---|---|---|---|---|"]
         for study in ("table", "degraded", "ablation"):
-            s = [r for r in rs if r["study"] == study]
-            if not s:
-                continue
-            rates = {}
-            for r in s:
-                for e in r["evals"] + list(r.get("degraded", {}).values()):
-                    eps, sec = rates.get(r["obs"], (0, 0.0))
-                    rates[r["obs"]] = (eps + e["episodes"], sec + e["seconds"])
-            per = "; ".join(f"{o}: {60 * n / max(t, 1e-9):.1f}" for o, (n, t) in rates.items())
-            lines.append(f"| {study} | {len(s)} | {sum(r['train_seconds'] for r in s) / len(s):.0f} | {per} |")
+            for obs in ("point_cloud", "pixels"):
+                for kind in ("cdp", "dp"):
+                    s = [r for r in rs if (r["study"], r["obs"], r["kind"]) == (study, obs, kind)]
+                    if not s:
+                        continue
+                    # the degraded study's "clean" is its last checkpoint's evaluation, counted once
+                    evals = [e for r in s for e in r["evals"] + [v for k, v in r.get("degraded", {}).items()
+                                                                 if k != "clean"]]
+                    n, sec = sum(e["episodes"] for e in evals), sum(e["seconds"] for e in evals)
+                    train = sorted(r["train_seconds"] for r in s)[len(s) // 2]
+                    lines.append(f"| {study} | {obs} | {kind.upper()} | {len(s)} | {train} | {60 * n / max(sec, 1e-9):.1f} |")
     text = "\n".join(lines) + "\n"
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{name}.md").write_text(text)
