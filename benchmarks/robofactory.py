@@ -6,6 +6,7 @@ curve (Fig. 4a) and the ablations on Lift Barrier.
     python benchmarks/robofactory.py ablations  [--seeds 0] ...                       # CDP3: history noise, chunk, history / target lengths
     python benchmarks/robofactory.py report                                           # the tables and plots from the runs so far
     python benchmarks/robofactory.py calibrate                                        # what one run of each kind costs here
+    python benchmarks/robofactory.py table --dry-run                                  # runs left and their projected hours
 
 Protocol (the same for every method of a comparison): the seed changes the demonstrations (the
 expert's episodes from that seed on), the training and the evaluation episodes together; the
@@ -83,12 +84,16 @@ def episode_cap(task: str) -> int:
     return EPISODE_STEPS[task]
 
 
+def dataset_path(task: str, obs: str, points: int, seed: int, args) -> Path:
+    name = f"{task}-{obs}{'-' + str(points) if obs == 'point_cloud' else ''}-T{episode_cap(task)}-seed{seed}"
+    return args.work / "data" / name
+
+
 def dataset(task: str, obs: str, points: int, seed: int, args):
     from cdp.data import DemoDataset, collect_demos
 
     cap = episode_cap(task)
-    name = f"{task}-{obs}{'-' + str(points) if obs == 'point_cloud' else ''}-T{cap}-seed{seed}"
-    path = args.work / "data" / name
+    path = dataset_path(task, obs, points, seed, args)
     kw = {"num_points": points} if obs == "point_cloud" else {"image_size": 64}
     # collect_demos resumes: a rerun appends the missing episodes, never rewrites the kept ones.
     if not (path / "meta.json").exists() or DemoDataset.load(path).n_episodes < args.demos:
@@ -167,6 +172,37 @@ def _plan(args):
                 for _, changes, _ in rows:
                     plan.append(("ablation", "lift-barrier", "point_cloud", 128, "cdp", seed, changes, False))
     return plan
+
+
+# What a run costs when none of its kind is recorded yet (session 7, this 2-core VM, default budget): training
+# seconds by (obs, method), evaluation episodes a minute by obs, and seconds a demonstration episode.
+DEFAULT_COST = {"train": {("point_cloud", "cdp"): 400, ("point_cloud", "dp"): 70, ("pixels", "cdp"): 1300,
+                          ("pixels", "dp"): 200},
+                "episodes_per_min": {"point_cloud": 3.3, "pixels": 3.9}, "demo_s": 40}
+
+
+def estimate(plan, runs: dict, args) -> tuple[int, float]:
+    """(runs left, hours left) of a plan, from the recorded runs' costs at this budget (DEFAULT_COST else)."""
+    done = [r for r in runs.values() if r["steps"] == args.steps]
+    left, seconds, datasets = 0, 0.0, set()
+    for study, task, obs, points, kind, seed, changes, degraded in plan:
+        probe = {"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed,
+                 "steps": args.steps, "changes": changes, "max_steps": episode_cap(task), "eval_envs": args.eval_envs}
+        if _key(probe) in runs:
+            continue
+        left += 1
+        same = sorted(r["train_seconds"] for r in done if (r["obs"], r["kind"]) == (obs, kind))
+        train = same[len(same) // 2] if same else DEFAULT_COST["train"][(obs, kind)]
+        evals = [e for r in done if r["obs"] == obs for e in r["evals"]]
+        rate = (60 * sum(e["episodes"] for e in evals) / sum(e["seconds"] for e in evals) if evals
+                else DEFAULT_COST["episodes_per_min"][obs])
+        episodes = args.evals * args.episodes + (len(DEGRADATIONS) - 1) * args.episodes * degraded
+        seconds += train + 60 * episodes / rate
+        path = dataset_path(task, obs, points, seed, args)
+        if path not in datasets and not (path / "meta.json").exists():
+            datasets.add(path)
+            seconds += args.demos * DEFAULT_COST["demo_s"] * episode_cap(task) / 250
+    return left, seconds / 3600
 
 
 def _stats(xs):
@@ -293,7 +329,8 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("command", choices=("table", "degraded", "ablations", "report", "calibrate"))
-    p.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
+    p.add_argument("--seeds", type=int, nargs="*", default=None,
+                   help="default: 0 1 2 (table, degraded), 0 (ablations: one seed, as the issue allows)")
     p.add_argument("--tasks", nargs="*", default=list(TASKS), choices=TASKS)
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--batch-size", type=int, default=32)
@@ -310,7 +347,10 @@ def main():
     p.add_argument("--layers", type=int, default=2)
     p.add_argument("--work", type=Path, default=Path("outputs/robofactory"))
     p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
+    p.add_argument("--dry-run", action="store_true", help="say how many runs are left and what they would cost")
     args = p.parse_args()
+    if args.seeds is None:
+        args.seeds = [0] if args.command == "ablations" else [0, 1, 2]
     if args.quick:
         args.seeds, args.tasks, args.steps, args.demos, args.evals, args.episodes, args.eval_envs = \
             [0], ["lift-barrier"], 2, 1, 1, 1, 1
@@ -328,6 +368,11 @@ def main():
             print(f"{obs}: train {r['train_seconds']} s for {args.steps} steps, evals "
                   f"{[e['seconds'] for e in r['evals']]} s for {args.episodes} episodes each, total "
                   f"{time.time() - t0:.0f} s; score {r['score']:.2f}", flush=True)
+        return
+    if args.dry_run:
+        left, hours = estimate(_plan(args), runs, args)
+        print(f"{args.command}: {left} of {len(_plan(args))} runs left, about {hours:.1f} h here "
+              "(from the recorded runs' costs at this budget)")
         return
     if args.command != "report":
         for study, task, obs, points, kind, seed, changes, degraded in _plan(args):

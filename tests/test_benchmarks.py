@@ -37,3 +37,5 @@ def test_robofactory_study_runs_resumes_and_reports(tmp_path):
         assert label in table, table
     again = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "score" not in again.stdout.split("# RoboFactory")[0]  # nothing rerun
+    left = subprocess.run([*cmd, "--dry-run"], cwd=BENCH, capture_output=True, text=True, timeout=300)
+    assert left.returncode == 0 and "table: 0 of 4 runs left" in left.stdout, left.stdout + left.stderr[-2000:]
