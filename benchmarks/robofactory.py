@@ -153,6 +153,12 @@ def _key(r) -> str:
             f"/T{r.get('max_steps', 200)}/E{r.get('eval_envs', 2)}")
 
 
+def _planned_key(study, task, obs, points, kind, seed, changes, args) -> str:
+    """The key a planned run will have in the record."""
+    return _key({"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed,
+                 "steps": args.steps, "changes": changes, "max_steps": episode_cap(task), "eval_envs": args.eval_envs})
+
+
 def _plan(args):
     """(study, task, obs, points, kind, seed, changes, degraded) of every run the command asks for."""
     plan = []
@@ -186,9 +192,7 @@ def estimate(plan, runs: dict, args) -> tuple[int, float]:
     done = [r for r in runs.values() if r["steps"] == args.steps]
     left, seconds, datasets = 0, 0.0, set()
     for study, task, obs, points, kind, seed, changes, degraded in plan:
-        probe = {"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed,
-                 "steps": args.steps, "changes": changes, "max_steps": episode_cap(task), "eval_envs": args.eval_envs}
-        if _key(probe) in runs:
+        if _planned_key(study, task, obs, points, kind, seed, changes, args) in runs:
             continue
         left += 1
         same = sorted(r["train_seconds"] for r in done if (r["obs"], r["kind"]) == (obs, kind))
@@ -376,10 +380,7 @@ def main():
         return
     if args.command != "report":
         for study, task, obs, points, kind, seed, changes, degraded in _plan(args):
-            probe = {"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed,
-                     "steps": args.steps, "changes": changes, "max_steps": episode_cap(task),
-                     "eval_envs": args.eval_envs}
-            if _key(probe) in runs:
+            if _planned_key(study, task, obs, points, kind, seed, changes, args) in runs:
                 continue
             r = train_and_evaluate(study, task, obs, points, kind, seed, args, changes, degraded)
             runs[_key(r)] = r
