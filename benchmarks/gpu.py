@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from _common import header, save_bars, write
+from _common import header, save_bars, time_ms, write
 from cdp import CDPConfig, CausalDiffusionPolicy
 from cdp.modules import DiffusionSampler
 from kv_cache import ar_step
@@ -40,17 +40,12 @@ def sync(device):
         torch.cuda.synchronize(device)
 
 
-def time_calls(fn, device, rounds, iters):
-    """Median and min of ``rounds`` means of ``iters`` calls, ms, synchronised."""
-    per = []
-    for _ in range(rounds):
+def synced(fn, device):
+    """``fn`` followed by a device synchronisation, so ``_common.time_ms`` times the GPU's work too."""
+    def call():
+        fn()
         sync(device)
-        t0 = time.perf_counter()
-        for _ in range(iters):
-            fn()
-        sync(device)
-        per.append((time.perf_counter() - t0) / iters * 1e3)
-    return statistics.median(per), min(per)
+    return call
 
 
 def ar_variant(cfg, B, device, dtype, kind):
@@ -130,7 +125,7 @@ def main():
         times = {k: [] for k in variants}
         for _ in range(rounds):  # alternating rounds
             for k, (call, *_rest) in variants.items():
-                times[k].append(time_calls(call, device, 1, iters)[0])
+                times[k].append(time_ms(synced(call, device), rounds=1, iters=iters, warmup=1)[0])
         for (dt_name, kind), (call, out, compile_s) in variants.items():
             diff = (out.float() - ref.float()).abs().max().item()
             if diff > TOLERANCE[dt_name]:
@@ -142,7 +137,8 @@ def main():
         label = ("bf16 autocast" if bf16 else "float32") + (", torch.compile" if compiled else "")
         print("training step:", label, flush=True)
         step = train_variant(device, args.quick, bf16, compiled)
-        train.append((label, *time_calls(step, device, rounds, max(3, iters // 4))))
+        med, lo, _ = time_ms(synced(step, device), rounds=rounds, iters=max(3, iters // 4), warmup=1)
+        train.append((label, med, lo))
     name_dev = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU (quick mode)"
     lines = ["# On a GPU: the cached AR step and the training step\n", header("float32 / bfloat16"),
              f"- device: {name_dev}\n",
