@@ -89,11 +89,46 @@ def dataset_path(task: str, obs: str, points: int, seed: int, args) -> Path:
     return args.work / "data" / name
 
 
+TABLE_POINTS = 128  # Table 1's clouds; the degraded study's 64-point clouds are cut from these demonstrations
+
+
+def fewer_points(ds, points: int, path: Path):
+    """``ds`` with ``points``-point clouds, saved at ``path``: the first ``points`` of each stored cloud.
+
+    Greedy farthest-point sampling from a fixed first point picks the same first k points whatever
+    the number it is asked for, so the prefix is exactly the cloud the env gives at ``points`` (the
+    env's sampler is checked for this in tests/test_maniskill.py). The degraded study then trains on
+    Table 1's demonstrations without rendering them again. A cloud padded by repetition (fewer valid
+    points than stored) has no such prefix: it repeats its first point, and is refused.
+    """
+    from cdp.data import DemoDataset
+
+    pc = ds.frames["point_cloud"]                                                  # (N, P, 3)
+    if points > pc.shape[1]:
+        raise ValueError(f"{path}: cannot cut {points}-point clouds from {pc.shape[1]}-point ones")
+    padded = (pc[:, 1:] == pc[:, :1]).all(-1).any(-1)                             # (N,)
+    if bool(padded.any()):
+        raise ValueError(f"{path}: {int(padded.sum())} stored clouds were padded by repetition (frame "
+                         f"{int(padded.nonzero()[0])} first): their first {points} points are not a farthest-point sample")
+    frames = ds.frames.clone()
+    frames["point_cloud"] = pc[:, :points].contiguous()
+    meta = {k: v for k, v in ds.meta.items() if k not in ("format", "files", "frames", "episodes", "obs_shapes")}
+    meta["env_kwargs"] = {**meta.get("env_kwargs", {}), "num_points": points}
+    meta["derived_from"] = {"dataset": str(ds.meta.get("env")), "num_points": int(pc.shape[1]),
+                            "how": f"the first {points} points of each farthest-point sample"}
+    DemoDataset(frames, meta).save(path)
+    return DemoDataset.load(path)
+
+
 def dataset(task: str, obs: str, points: int, seed: int, args):
     from cdp.data import DemoDataset, collect_demos
 
     cap = episode_cap(task)
     path = dataset_path(task, obs, points, seed, args)
+    if obs == "point_cloud" and points < TABLE_POINTS:
+        if not (path / "meta.json").exists() or DemoDataset.load(path).n_episodes < args.demos:
+            fewer_points(dataset(task, obs, TABLE_POINTS, seed, args), points, path)
+        return DemoDataset.load(path)
     kw = {"num_points": points} if obs == "point_cloud" else {"image_size": 64}
     # collect_demos resumes: a rerun appends the missing episodes, never rewrites the kept ones.
     if not (path / "meta.json").exists() or DemoDataset.load(path).n_episodes < args.demos:
@@ -167,7 +202,7 @@ def _plan(args):
             for task in args.tasks:
                 for obs in args.obs:
                     for kind in ("cdp", "dp"):
-                        plan.append(("table", task, obs, 128, kind, seed, {}, False))
+                        plan.append(("table", task, obs, TABLE_POINTS, kind, seed, {}, False))
     elif args.command == "degraded":
         for seed in args.seeds:
             for kind in ("cdp", "dp"):
@@ -202,7 +237,7 @@ def estimate(plan, runs: dict, args) -> tuple[int, float]:
                 else DEFAULT_COST["episodes_per_min"][obs])
         episodes = args.evals * args.episodes + (len(DEGRADATIONS) - 1) * args.episodes * degraded
         seconds += train + 60 * episodes / rate
-        path = dataset_path(task, obs, points, seed, args)
+        path = dataset_path(task, obs, max(points, TABLE_POINTS) if obs == "point_cloud" else points, seed, args)
         if path not in datasets and not (path / "meta.json").exists():
             datasets.add(path)
             seconds += args.demos * DEFAULT_COST["demo_s"] * episode_cap(task) / 250

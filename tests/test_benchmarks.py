@@ -39,3 +39,36 @@ def test_robofactory_study_runs_resumes_and_reports(tmp_path):
     assert again.returncode == 0 and "score" not in again.stdout.split("# RoboFactory")[0]  # nothing rerun
     left = subprocess.run([*cmd, "--dry-run"], cwd=BENCH, capture_output=True, text=True, timeout=300)
     assert left.returncode == 0 and "table: 0 of 4 runs left" in left.stdout, left.stdout + left.stderr[-2000:]
+
+
+def test_robofactory_cuts_fewer_point_clouds_from_stored_demonstrations(tmp_path, monkeypatch):
+    """The degraded study's 64-point dataset: the stored clouds' prefixes, with the env's 64-point meta;
+    clouds padded by repetition (not a farthest-point sample) are refused."""
+    import torch
+    from tensordict import TensorDict
+
+    from cdp.data import DemoDataset
+    from cdp.envs.maniskill import batched_farthest_point_sample
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    import robofactory
+
+    g = torch.Generator().manual_seed(0)
+    raw = torch.rand(6, 500, 3, generator=g)
+    clouds = batched_farthest_point_sample(raw, torch.ones(6, 500, dtype=torch.bool), 16)
+    frames = TensorDict(point_cloud=clouds, agent_pos=torch.randn(6, 2), action=torch.randn(6, 2),
+                        episode=torch.tensor([0, 0, 0, 1, 1, 1]), step=torch.tensor([0, 1, 2, 0, 1, 2]),
+                        success=torch.ones(6, 1, dtype=torch.bool), batch_size=[6])
+    src = DemoDataset(frames, {"obs_keys": ["agent_pos", "point_cloud"], "env": "robofactory/lift-barrier",
+                               "env_kwargs": {"num_points": 16}})
+    src.save(tmp_path / "full")
+    cut = robofactory.fewer_points(DemoDataset.load(tmp_path / "full"), 8, tmp_path / "cut")
+    ref = batched_farthest_point_sample(raw, torch.ones(6, 500, dtype=torch.bool), 8)
+    assert torch.equal(cut.frames["point_cloud"], ref)
+    assert torch.equal(cut.frames["action"], frames["action"]) and cut.n_episodes == 2
+    assert cut.meta["env_kwargs"]["num_points"] == 8 and cut.meta["obs_shapes"]["point_cloud"] == [8, 3]
+    frames["point_cloud"][4] = raw[4, torch.arange(16) % 5]  # a 5-point cloud, padded by repetition
+    DemoDataset(frames, src.meta).save(tmp_path / "padded")
+    with pytest.raises(ValueError, match="padded by repetition"):
+        robofactory.fewer_points(DemoDataset.load(tmp_path / "padded"), 8, tmp_path / "cut2")
+    assert not (tmp_path / "cut2").exists()

@@ -263,3 +263,14 @@ def test_a_maniskill_batch_resets_each_env_on_its_own_in_a_collector(small_confi
     assert fake.resets[:2] == [[0, 1, 2, 3]] * 2, fake.resets[:6]
     partial = fake.resets[2:]
     assert all(len(r) < 4 for r in partial) and [0] in partial and [3] in partial, fake.resets
+
+
+def test_farthest_point_samples_of_fewer_points_are_prefixes():
+    """What lets the degraded study cut 64-point clouds from Table 1's 128-point demonstrations."""
+    from cdp.envs.maniskill import batched_farthest_point_sample
+
+    g = torch.Generator().manual_seed(1)
+    pts = torch.rand(4, 3000, 3, generator=g)
+    valid = torch.rand(4, 3000, generator=g) > 0.5
+    assert torch.equal(batched_farthest_point_sample(pts, valid, 128)[:, :64],
+                       batched_farthest_point_sample(pts, valid, 64))
