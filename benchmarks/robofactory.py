@@ -303,13 +303,16 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
         lines += ["## Degraded observations (Fig. 4a): trained on clean 64-point clouds, evaluated degraded\n",
                   "| degradation | CDP3 success % (mean ± std over seeds) | DP3 | CDP3 / its clean | DP3 / its clean |",
                   "|---|---|---|---|---|"]
+        seeds = {kind: sorted(r["seed"] for r in deg if r["kind"] == kind) for kind in ("cdp", "dp")}
+        lines.insert(-3, f"Seeds: CDP3 {seeds['cdp']}, DP3 {seeds['dp']}; each point is the last checkpoint's "
+                         f"{args.episodes} episodes a seed (binomial SE up to {_se(0.5, args.episodes):.0f} points).\n")
         curves = {}
         for kind in ("cdp", "dp"):
-            for name, _ in DEGRADATIONS:
-                xs = [100 * r["degraded"][name]["success"] for r in deg if r["kind"] == kind]
+            for label, _ in DEGRADATIONS:
+                xs = [100 * r["degraded"][label]["success"] for r in deg if r["kind"] == kind]
                 if xs:
                     curves.setdefault(kind, []).append(_stats(xs))
-        for i, (name, _) in enumerate(DEGRADATIONS):
+        for i, (label, _) in enumerate(DEGRADATIONS):
             cells = []
             for kind in ("cdp", "dp"):
                 c = curves.get(kind)
@@ -318,7 +321,7 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
             for kind in ("cdp", "dp"):
                 c = curves.get(kind)
                 ratios.append(f"{c[i][0] / c[0][0]:.2f}" if c and c[0][0] > 0 else "-")
-            lines.append(f"| {name} | {cells[0]} | {cells[1]} | {ratios[0]} | {ratios[1]} |")
+            lines.append(f"| {label} | {cells[0]} | {cells[1]} | {ratios[0]} | {ratios[1]} |")
         fig, ax = plt.subplots(figsize=(8, 3.5))
         names = [n for n, _ in DEGRADATIONS]
         for kind, label in (("cdp", "CDP3"), ("dp", "DP3")):

@@ -72,3 +72,26 @@ def test_robofactory_cuts_fewer_point_clouds_from_stored_demonstrations(tmp_path
     with pytest.raises(ValueError, match="padded by repetition"):
         robofactory.fewer_points(DemoDataset.load(tmp_path / "padded"), 8, tmp_path / "cut2")
     assert not (tmp_path / "cut2").exists()
+
+
+def test_robofactory_report_writes_the_degraded_curve_under_the_study_name(tmp_path, monkeypatch):
+    """A degradation's label must not rename the report's files (it once wrote 'occlusion 50 %.md')."""
+    from argparse import Namespace
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    import robofactory
+
+    monkeypatch.setattr(robofactory, "RESULTS", tmp_path)
+    args = Namespace(steps=10, batch_size=4, lr=1e-3, demos=2, evals=1, episodes=10, width=32, layers=1, eval_envs=1)
+    runs = {}
+    for kind, clean in (("cdp", 0.5), ("dp", 0.2)):
+        degraded = {label: {"success": clean / (1 + i), "episodes": 10, "seconds": 60.0}
+                    for i, (label, _) in enumerate(robofactory.DEGRADATIONS)}
+        r = {"study": "degraded", "task": "lift-barrier", "obs": "point_cloud", "points": 64, "kind": kind, "seed": 0,
+             "steps": 10, "max_steps": 250, "eval_envs": 1, "changes": {}, "evals": [degraded["clean"]],
+             "score": clean, "train_seconds": 5, "degraded": degraded}
+        runs[robofactory._key(r)] = r
+    text = robofactory.report(runs, args, "study")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["study.md", "study_degraded.png"]
+    assert "| noise 12 cm | 10 ± 0 | 4 ± 0 | 0.20 | 0.20 |" in text, text
+    assert "Seeds: CDP3 [0], DP3 [0]" in text
