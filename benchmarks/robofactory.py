@@ -33,6 +33,7 @@ from pathlib import Path
 import torch
 
 from _common import RESULTS, header
+from cdp.envs import eval_max_steps
 
 TASKS = ("lift-barrier", "place-food")
 PAPER_TABLE = {  # Table 1 of the paper, RoboFactory columns: success in %
@@ -75,13 +76,10 @@ def model_config(kind: str, args, **changes) -> dict:
     return cfg
 
 
-# RoboFactory's own episode lengths (its envs' max_episode_steps), for demonstrations and evaluation alike.
-# Place Food's expert needs them: 0 of 65 episodes succeeded when cut at 200 steps.
-EPISODE_STEPS = {"lift-barrier": 250, "place-food": 300}
-
-
 def episode_cap(task: str) -> int:
-    return EPISODE_STEPS[task]
+    """RoboFactory's own episode length (250 / 300 steps), for demonstrations and evaluation alike.
+    Place Food's expert needs it: 0 of 65 episodes succeeded when cut at 200 steps."""
+    return eval_max_steps(f"robofactory/{task}")
 
 
 def dataset_path(task: str, obs: str, points: int, seed: int, args) -> Path:
@@ -92,8 +90,9 @@ def dataset_path(task: str, obs: str, points: int, seed: int, args) -> Path:
 TABLE_POINTS = 128  # Table 1's clouds; the degraded study's 64-point clouds are cut from these demonstrations
 
 
-def fewer_points(ds, points: int, path: Path):
-    """``ds`` with ``points``-point clouds, saved at ``path``: the first ``points`` of each stored cloud.
+def fewer_points(source: Path, points: int, path: Path):
+    """The dataset at ``source`` with ``points``-point clouds, saved at ``path``: the first ``points``
+    of each stored cloud.
 
     Greedy farthest-point sampling from a fixed first point picks the same first k points whatever
     the number it is asked for, so the prefix is exactly the cloud the env gives at ``points`` (the
@@ -103,6 +102,7 @@ def fewer_points(ds, points: int, path: Path):
     """
     from cdp.data import DemoDataset
 
+    ds = DemoDataset.load(source)
     pc = ds.frames["point_cloud"]                                                  # (N, P, 3)
     if points > pc.shape[1]:
         raise ValueError(f"{path}: cannot cut {points}-point clouds from {pc.shape[1]}-point ones")
@@ -114,7 +114,7 @@ def fewer_points(ds, points: int, path: Path):
     frames["point_cloud"] = pc[:, :points].contiguous()
     meta = {k: v for k, v in ds.meta.items() if k not in ("format", "files", "frames", "episodes", "obs_shapes")}
     meta["env_kwargs"] = {**meta.get("env_kwargs", {}), "num_points": points}
-    meta["derived_from"] = {"dataset": str(ds.meta.get("env")), "num_points": int(pc.shape[1]),
+    meta["derived_from"] = {"dataset": str(source), "num_points": int(pc.shape[1]),
                             "how": f"the first {points} points of each farthest-point sample"}
     DemoDataset(frames, meta).save(path)
     return DemoDataset.load(path)
@@ -127,7 +127,8 @@ def dataset(task: str, obs: str, points: int, seed: int, args):
     path = dataset_path(task, obs, points, seed, args)
     if obs == "point_cloud" and points < TABLE_POINTS:
         if not (path / "meta.json").exists() or DemoDataset.load(path).n_episodes < args.demos:
-            fewer_points(dataset(task, obs, TABLE_POINTS, seed, args), points, path)
+            dataset(task, obs, TABLE_POINTS, seed, args)  # made first if absent
+            fewer_points(dataset_path(task, obs, TABLE_POINTS, seed, args), points, path)
         return DemoDataset.load(path)
     kw = {"num_points": points} if obs == "point_cloud" else {"image_size": 64}
     # collect_demos resumes: a rerun appends the missing episodes, never rewrites the kept ones.

@@ -83,4 +83,5 @@ class FakeExpert(TensorDictModuleBase):
 
 
 def register():
-    register_env("dexart", FakeArticulation, TASKS, FakeExpert, max_steps={"laptop": 60, "toilet": 60})
+    register_env("dexart", FakeArticulation, TASKS, FakeExpert, max_steps={"laptop": 60, "toilet": 60},
+                 eval_steps={"laptop": 80, "toilet": 80})

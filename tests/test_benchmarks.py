@@ -62,15 +62,16 @@ def test_robofactory_cuts_fewer_point_clouds_from_stored_demonstrations(tmp_path
     src = DemoDataset(frames, {"obs_keys": ["agent_pos", "point_cloud"], "env": "robofactory/lift-barrier",
                                "env_kwargs": {"num_points": 16}})
     src.save(tmp_path / "full")
-    cut = robofactory.fewer_points(DemoDataset.load(tmp_path / "full"), 8, tmp_path / "cut")
+    cut = robofactory.fewer_points(tmp_path / "full", 8, tmp_path / "cut")
     ref = batched_farthest_point_sample(raw, torch.ones(6, 500, dtype=torch.bool), 8)
     assert torch.equal(cut.frames["point_cloud"], ref)
     assert torch.equal(cut.frames["action"], frames["action"]) and cut.n_episodes == 2
     assert cut.meta["env_kwargs"]["num_points"] == 8 and cut.meta["obs_shapes"]["point_cloud"] == [8, 3]
+    assert cut.meta["derived_from"]["dataset"] == str(tmp_path / "full")
     frames["point_cloud"][4] = raw[4, torch.arange(16) % 5]  # a 5-point cloud, padded by repetition
     DemoDataset(frames, src.meta).save(tmp_path / "padded")
     with pytest.raises(ValueError, match="padded by repetition"):
-        robofactory.fewer_points(DemoDataset.load(tmp_path / "padded"), 8, tmp_path / "cut2")
+        robofactory.fewer_points(tmp_path / "padded", 8, tmp_path / "cut2")
     assert not (tmp_path / "cut2").exists()
 
 

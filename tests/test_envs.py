@@ -143,6 +143,10 @@ def test_a_simulator_added_in_one_file_runs_collect_train_eval(tmp_path):
     assert "expert success 100%" in out
     cdp("train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--steps", "2", "--eval-episodes", "0",
         "--quiet", "--set", *TINY)
+    # Demonstrations stop at the 60-step cap; the policy is evaluated at the task's own 80 steps.
+    from cdp.policy import read_checkpoint
+
+    assert read_checkpoint(tmp_path / "r" / "checkpoint.pt")["run"]["eval_max_steps"] == 80
     shown = cdp("eval", "--checkpoint", str(tmp_path / "r" / "checkpoint.pt"), "--episodes", "1", "--quiet")
     assert "| dexart/laptop | point_cloud | 0.0 | 1 |" in shown
     # Without the plugin the env is unknown, and the message lists what is known.

@@ -10,7 +10,7 @@ import torch
 from helpers import TINY
 
 from cdp.cli import main as cli
-from cdp.envs import default_max_steps, list_envs, make_env, make_expert
+from cdp.envs import default_max_steps, eval_max_steps, list_envs, make_env, make_expert
 
 TASKS = ["robofactory/lift-barrier", "robofactory/place-food", "maniskill/pick-cube", "maniskill/stack-cube"]
 # Per frame: the arms' joints (9 per Panda) beside images and clouds; the action is 8 per arm.
@@ -23,6 +23,16 @@ def test_registry_lists_the_maniskill_tasks_with_their_caps():
         assert name in list_envs()
     assert default_max_steps("robofactory/place-food") > default_max_steps("robofactory/lift-barrier")
     assert default_max_steps("metaworld/reach") == 200
+    # Evaluation runs RoboFactory's own episode lengths, longer than the demonstrations' caps.
+    import gymnasium as gym
+
+    import cdp.envs.robofactory  # noqa: F401  (registers the gym ids)
+
+    for task, gym_id in (("lift-barrier", "LiftBarrier-cdp-v1"), ("place-food", "PlaceFood-cdp-v1")):
+        name = f"robofactory/{task}"
+        assert eval_max_steps(name, collected=default_max_steps(name)) == gym.spec(gym_id).max_episode_steps
+        assert eval_max_steps(name) > default_max_steps(name)
+    assert eval_max_steps("maniskill/pick-cube", collected=90) == 90
 
 
 @pytest.mark.parametrize("obs", ["state", "pixels", "point_cloud"])

@@ -257,6 +257,7 @@ def cmd_train(args, extra_eval=None):
 
 
 def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt):
+    from .envs import eval_max_steps
     from .evaluate import evaluate
     from .train import Trainer, make_logger
 
@@ -264,7 +265,7 @@ def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt):
     policy = _build_policy(dataset, config.to_dict(), args.policy, seed=tcfg.seed)
     eval_cfg = preset.get("eval", {})
     eval_episodes = args.eval_episodes if args.eval_episodes is not None else eval_cfg.get("episodes", tcfg.eval_episodes)
-    eval_steps = eval_cfg.get("max_steps", dataset.meta.get("max_steps", tcfg.eval_max_steps))
+    eval_steps = eval_cfg.get("max_steps") or eval_max_steps(env_name, dataset.meta.get("max_steps", tcfg.eval_max_steps))
     env_kwargs = dataset.meta.get("env_kwargs", {})
 
     def eval_fn(p):

@@ -13,31 +13,47 @@ from torchrl.envs import Compose, EnvBase, GymWrapper, InitTracker, StepCounter,
 
 from .transforms import DropPoints, FrameStack, GaussianNoise, LowerResolution, OccludePoints, SubsamplePoints
 
-__all__ = ["make_env", "register_env", "list_envs", "default_max_steps", "policy_observation_shapes", "FrameStack",
+__all__ = ["make_env", "register_env", "list_envs", "default_max_steps", "eval_max_steps", "policy_observation_shapes", "FrameStack",
            "GaussianNoise", "SubsamplePoints", "DropPoints", "OccludePoints", "LowerResolution", "make_expert"]
 
 # name prefix -> (factory(task, obs=, seed=, terminate_on_success=, **kw) -> gymnasium or TorchRL env,
 #                 tasks, expert factory)
 _REGISTRY: dict = {}
 _MAX_STEPS: dict = {}
+_EVAL_STEPS: dict = {}
 
 
 def register_env(prefix: str, factory: Callable, tasks, expert: Callable | None = None,
-                 max_steps: dict | None = None) -> None:
+                 max_steps: dict | None = None, eval_steps: dict | None = None) -> None:
     """Add a simulator: ``make_env(f"{prefix}/{task}")`` will call ``factory(task, ...)``.
 
     ``factory`` returns a gymnasium env (wrapped in TorchRL's ``GymWrapper``) or a TorchRL
     ``EnvBase``; ``expert(task)`` a TorchRL actor that reads ``"expert_state"``;
-    ``max_steps`` maps a task to its episode cap for collection (default 200).
+    ``max_steps`` maps a task to its episode cap for collection (default 200); ``eval_steps``
+    to the task's own episode length, where a policy is evaluated longer than its demonstrations.
     """
     _REGISTRY[prefix] = (factory, tuple(tasks), expert)
     _MAX_STEPS.update({f"{prefix}/{t}": int(n) for t, n in (max_steps or {}).items()})
+    _EVAL_STEPS.update({f"{prefix}/{t}": int(n) for t, n in (eval_steps or {}).items()})
 
 
 def default_max_steps(name: str) -> int:
     """The episode cap ``cdp collect`` uses for ``name`` when none is given."""
     _lookup(name)
     return _MAX_STEPS.get(name, 200)
+
+
+def eval_max_steps(name: str, collected: int | None = None) -> int:
+    """The episode length a policy is evaluated at on ``name``: the task's own length where its
+    simulator registers one (a learned policy is slower than the expert whose demonstrations stop
+    near its success), else ``collected`` (the demonstrations' cap), else :func:`default_max_steps`.
+
+    Example:
+        >>> eval_max_steps("robofactory/lift-barrier", collected=130), eval_max_steps("metaworld/reach", 80)
+        (250, 80)
+    """
+    _lookup(name)
+    return _EVAL_STEPS.get(name, collected or default_max_steps(name))
 
 
 def list_envs() -> list[str]:
@@ -162,8 +178,10 @@ def _register_builtin():
     # Caps leave the experts (first success at ~90, ~125, ~95 and ~210 steps) room to finish.
     register_env("maniskill", maniskill, ("pick-cube", "stack-cube"), maniskill_expert,
                  max_steps={"pick-cube": 120, "stack-cube": 160})
+    # Evaluation runs RoboFactory's own episode lengths (its envs' max_episode_steps).
     register_env("robofactory", maniskill, ("lift-barrier", "place-food"), robofactory_expert,
-                 max_steps={"lift-barrier": 130, "place-food": 250})
+                 max_steps={"lift-barrier": 130, "place-food": 250},
+                 eval_steps={"lift-barrier": 250, "place-food": 300})
 
 
 def _load_plugins():
