@@ -27,7 +27,7 @@ quickstart: install
 
 ## The test suite (what CI runs).
 test: install
-	CDP_TUTORIAL_SMALL=1 $(BIN)/python -m pytest -q tests src/cdp --doctest-modules --nbmake tutorials
+	CDP_TUTORIAL_SMALL=1 $(BIN)/python -m pytest -q --durations=25 tests src/cdp --doctest-modules --nbmake tutorials
 
 test-fast: install
 	$(BIN)/python -m pytest -q tests -m "not slow"
