@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 
 from _common import RESULTS, header
-from cdp.envs import eval_max_steps
+from cdp.envs import default_max_steps, eval_max_steps
 
 TASKS = ("lift-barrier", "place-food")
 PAPER_TABLE = {  # Table 1 of the paper, RoboFactory columns: success in %
@@ -76,14 +76,20 @@ def model_config(kind: str, args, **changes) -> dict:
     return cfg
 
 
-def episode_cap(task: str) -> int:
+def episode_cap(task: str, args) -> int:
     """RoboFactory's own episode length (250 / 300 steps), for demonstrations and evaluation alike.
-    Place Food's expert needs it: 0 of 65 episodes succeeded when cut at 200 steps."""
-    return eval_max_steps(f"robofactory/{task}")
+    Place Food's expert needs it: 0 of 65 episodes succeeded when cut at 200 steps. ``--quick`` (the
+    test suite's setting) evaluates 30-step episodes."""
+    return 30 if args.quick else eval_max_steps(f"robofactory/{task}")
+
+
+def demo_cap(task: str, args) -> int:
+    """The demonstrations' length: the task's, or under ``--quick`` the expert's cap (it has succeeded)."""
+    return default_max_steps(f"robofactory/{task}") if args.quick else episode_cap(task, args)
 
 
 def dataset_path(task: str, obs: str, points: int, seed: int, args) -> Path:
-    name = f"{task}-{obs}{'-' + str(points) if obs == 'point_cloud' else ''}-T{episode_cap(task)}-seed{seed}"
+    name = f"{task}-{obs}{'-' + str(points) if obs == 'point_cloud' else ''}-T{demo_cap(task, args)}-seed{seed}"
     return args.work / "data" / name
 
 
@@ -123,7 +129,7 @@ def fewer_points(source: Path, points: int, path: Path):
 def dataset(task: str, obs: str, points: int, seed: int, args):
     from cdp.data import DemoDataset, collect_demos
 
-    cap = episode_cap(task)
+    cap = demo_cap(task, args)
     path = dataset_path(task, obs, points, seed, args)
     if obs == "point_cloud" and points < TABLE_POINTS:
         if not (path / "meta.json").exists() or DemoDataset.load(path).n_episodes < args.demos:
@@ -143,7 +149,7 @@ def _evaluate(policy, task, obs, points, seed, args, **degrade):
 
     kw = {"num_points": points} if obs == "point_cloud" else {"image_size": 64}
     t0 = time.time()
-    r = evaluate(policy, f"robofactory/{task}", obs, episodes=args.episodes, max_steps=episode_cap(task),
+    r = evaluate(policy, f"robofactory/{task}", obs, episodes=args.episodes, max_steps=episode_cap(task, args),
                  seed=100_000 + 1000 * seed,
                  n_envs=args.eval_envs, env_kwargs=kw, **degrade)
     return {"success": r["success_rate"], "episodes": r["episodes"], "seconds": round(time.time() - t0, 1)}
@@ -160,7 +166,7 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
     tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
                        ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
     run_dir = args.work / "runs" / (f"{study}-{task}-{obs}{points if obs == 'point_cloud' else ''}-{kind}-{seed}"
-                                    f"-T{episode_cap(task)}")
+                                    f"-T{episode_cap(task, args)}")
     trainer = Trainer(policy, ds, tcfg, run_dir, progress=False)
     evals, train_s = [], 0.0
     for k in range(1, args.evals + 1):
@@ -169,7 +175,7 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
         train_s += time.time() - t0
         evals.append(_evaluate(trainer.ema.model, task, obs, points, seed, args))
     out = {"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed, "steps": args.steps,
-           "max_steps": episode_cap(task),
+           "max_steps": episode_cap(task, args),
            "changes": changes or {}, "evals": evals, "score": sum(e["success"] for e in evals) / len(evals),
            "train_seconds": round(train_s), "final_loss": sum(trainer.history[-50:]) / max(1, len(trainer.history[-50:])),
            "demos": ds.n_episodes, "frames": len(ds)}
@@ -192,7 +198,7 @@ def _key(r) -> str:
 def _planned_key(study, task, obs, points, kind, seed, changes, args) -> str:
     """The key a planned run will have in the record."""
     return _key({"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed,
-                 "steps": args.steps, "changes": changes, "max_steps": episode_cap(task), "eval_envs": args.eval_envs})
+                 "steps": args.steps, "changes": changes, "max_steps": episode_cap(task, args), "eval_envs": args.eval_envs})
 
 
 def _plan(args):
@@ -241,7 +247,7 @@ def estimate(plan, runs: dict, args) -> tuple[int, float]:
         path = dataset_path(task, obs, max(points, TABLE_POINTS) if obs == "point_cloud" else points, seed, args)
         if path not in datasets and not (path / "meta.json").exists():
             datasets.add(path)
-            seconds += args.demos * DEFAULT_COST["demo_s"] * episode_cap(task) / 250
+            seconds += args.demos * DEFAULT_COST["demo_s"] * demo_cap(task, args) / 250
     return left, seconds / 3600
 
 
@@ -262,7 +268,7 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
     import matplotlib.pyplot as plt
 
     # Only runs whose episodes had the task's length (earlier ones stopped at 200 steps) are reported.
-    rs = [r for r in runs.values() if r["steps"] == args.steps and r.get("max_steps", 200) == episode_cap(r["task"])
+    rs = [r for r in runs.values() if r["steps"] == args.steps and r.get("max_steps", 200) == episode_cap(r["task"], args)
           and r.get("eval_envs", 2) == args.eval_envs]
     short = [r for r in runs.values() if r["steps"] == args.steps and r not in rs]
     lines = ["# RoboFactory studies at a CPU budget\n", header(),
@@ -273,7 +279,8 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
              "history noise 1/2 (the paper's RoboFactory setting); DP / DP3: history 0, the same code path. Images "
              "64 x 64, point clouds 128 points (64 for the degraded study). A seed changes the demonstrations, "
              "training and evaluation together.\n",
-             f"- score of a run: success over {args.evals} checkpoints x {args.episodes} episodes; per cell the mean "
+             f"- score of a run: success over {args.evals} checkpoints x {args.episodes} episodes (of "
+             f"{' / '.join(str(episode_cap(t, args)) for t in TASKS)} steps, Lift Barrier / Place Food); per cell the mean "
              "and sample std over seeds, and (in brackets) the binomial standard error of one run's score.\n"]
     if short:
         lines.append(f"- not reported: {len(short)} earlier runs whose demonstrations and evaluation episodes stopped "

@@ -83,7 +83,8 @@ def test_robofactory_report_writes_the_degraded_curve_under_the_study_name(tmp_p
     import robofactory
 
     monkeypatch.setattr(robofactory, "RESULTS", tmp_path)
-    args = Namespace(steps=10, batch_size=4, lr=1e-3, demos=2, evals=1, episodes=10, width=32, layers=1, eval_envs=1)
+    args = Namespace(steps=10, batch_size=4, lr=1e-3, demos=2, evals=1, episodes=10, width=32, layers=1, eval_envs=1,
+                     quick=False)
     runs = {}
     for kind, clean in (("cdp", 0.5), ("dp", 0.2)):
         degraded = {label: {"success": clean / (1 + i), "episodes": 10, "seconds": 60.0}
