@@ -77,7 +77,9 @@ def main():
     for K in ([10] if args.quick else [10, 100]):
         cfg = CDPConfig(history=32, chunk=8, n_valid=8, n_redundant=0, n_heads=4, cyclic_period=40,
                         num_inference_steps=K, dropout=0.0, **size)
-        for optimized, dtype in ((False, torch.float32), (True, torch.float32), (True, torch.bfloat16)):
+        # --quick leaves out the bf16 compile (autotuned; tests/test_cache.py checks that path).
+        settings = ((False, torch.float32), (True, torch.float32)) + (() if args.quick else ((True, torch.bfloat16),))
+        for optimized, dtype in settings:
             cached, uncached = measure(cfg, 1, rounds, iters, optimized, dtype)
             name = ("official size" + (", optimize_for_inference" if optimized else "")
                     + (", bf16 weights" if dtype == torch.bfloat16 else ""))
