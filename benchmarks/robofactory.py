@@ -308,12 +308,12 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
     # 2. degraded observations
     deg = [r for r in rs if r["study"] == "degraded"]
     if deg:
+        seeds = {kind: sorted(r["seed"] for r in deg if r["kind"] == kind) for kind in ("cdp", "dp")}
         lines += ["## Degraded observations (Fig. 4a): trained on clean 64-point clouds, evaluated degraded\n",
+                  f"Seeds: CDP3 {seeds['cdp']}, DP3 {seeds['dp']}; each point is the last checkpoint's "
+                  f"{args.episodes} episodes a seed (binomial SE up to {_se(0.5, args.episodes):.0f} points).\n",
                   "| degradation | CDP3 success % (mean ± std over seeds) | DP3 | CDP3 / its clean | DP3 / its clean |",
                   "|---|---|---|---|---|"]
-        seeds = {kind: sorted(r["seed"] for r in deg if r["kind"] == kind) for kind in ("cdp", "dp")}
-        lines.insert(-3, f"Seeds: CDP3 {seeds['cdp']}, DP3 {seeds['dp']}; each point is the last checkpoint's "
-                         f"{args.episodes} episodes a seed (binomial SE up to {_se(0.5, args.episodes):.0f} points).\n")
         curves = {}
         for kind in ("cdp", "dp"):
             for label, _ in DEGRADATIONS:
@@ -346,13 +346,44 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
     abl = [r for r in rs if r["study"] == "ablation"]
     if abl:
         lines += ["## Ablations on Lift Barrier (CDP3, 128 points)\n",
+                  "Each setting changes only what its row says from the model above (history 20, chunk 4, 8 + 4 "
+                  "targets, history noise 1/2); the chunk rows use history 16 and 8 + 4 targets so that every "
+                  "chunk size tiles them. The reference row is Table 1's CDP3 run of the same seed (the "
+                  "paper's RoboFactory setting, history noise 1/2). Success in % with the binomial standard "
+                  "error of the run's score in brackets.\n",
                   "| ablation | setting | success % (per seed) | paper |", "|---|---|---|---|"]
+        seeds = sorted({r["seed"] for r in abl})
+        ref = [r for r in table if (r["task"], r["obs"], r["kind"]) == ("lift-barrier", "point_cloud", "cdp")
+               and r["seed"] in seeds]
+        groups = {}
         for title, rows in ABLATIONS.items():
             for label, changes, paper in rows:
-                xs = [100 * r["score"] for r in abl if r["changes"] == changes]
-                if xs:
-                    lines.append(f"| {title} | {label} | {', '.join(f'{x:.0f}' for x in xs)} | {paper} |")
+                cell = sorted((r for r in abl if r["changes"] == changes), key=lambda r: r["seed"])
+                if not cell:
+                    continue
+                n = sum(e["episodes"] for e in cell[0]["evals"])
+                xs = [100 * r["score"] for r in cell]
+                lines.append(f"| {title} | {label} | {', '.join(f'{x:.0f} (±{_se(x / 100, n):.0f})' for x in xs)} "
+                             f"| {paper} |")
+                groups.setdefault(title, []).append((label, sum(xs) / len(xs), _se(sum(xs) / len(xs) / 100, n), paper))
+        for r in sorted(ref, key=lambda r: r["seed"]):
+            n = sum(e["episodes"] for e in r["evals"])
+            lines.append(f"| reference (Table 1) | history noise 1/2, seed {r['seed']} | {100 * r['score']:.0f} "
+                         f"(±{_se(r['score'], n):.0f}) | - |")
         lines.append("")
+        fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups), 3.2), sharey=True, squeeze=False)
+        for ax, (title, pts) in zip(axes[0], groups.items()):
+            x = range(len(pts))
+            ax.bar(x, [m for _, m, _, _ in pts], yerr=[e for _, _, e, _ in pts], capsize=3, color="C0",
+                   label="ours (CDP3)")
+            ax.plot(x, [p for *_, p in pts], "k_", markersize=18, markeredgewidth=2, label="paper")
+            ax.set_xticks(list(x), [lb for lb, *_ in pts])
+            ax.set_title(title, fontsize=8)
+        axes[0][0].set_ylabel("success %")
+        axes[0][0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(RESULTS / f"{name}_ablations.png", dpi=120)
+        lines.append(f"![ablations]({name}_ablations.png)\n")
     # costs, per study, observation type and method: CDP's training encodes every history chunk's observation
     if rs:
         lines += ["## What it cost\n", "| study | obs | method | runs | train s / run (median) | eval episodes / min |",

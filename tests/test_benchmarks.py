@@ -97,3 +97,33 @@ def test_robofactory_report_writes_the_degraded_curve_under_the_study_name(tmp_p
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study.md", "study_degraded.png"]
     assert "| noise 12 cm | 10 ± 0 | 4 ± 0 | 0.20 | 0.20 |" in text, text
     assert "Seeds: CDP3 [0], DP3 [0]" in text
+
+
+def test_robofactory_report_tables_the_ablations_beside_the_paper_and_table_1s_run(tmp_path, monkeypatch):
+    """Each ablation row is the run with exactly that change (not a neighbour's), with its standard error and
+    the paper's number; Table 1's CDP3 run of the same seed is the reference row; the plot is written."""
+    from argparse import Namespace
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    import robofactory
+
+    monkeypatch.setattr(robofactory, "RESULTS", tmp_path)
+    args = Namespace(steps=10, batch_size=4, lr=1e-3, demos=2, evals=2, episodes=10, width=32, layers=1, eval_envs=1,
+                     quick=False)
+
+    def run(study, changes, score, seed=0, kind="cdp"):
+        evals = [{"success": score, "episodes": 10, "seconds": 60.0}] * 2
+        return {"study": study, "task": "lift-barrier", "obs": "point_cloud", "points": 128, "kind": kind,
+                "seed": seed, "steps": 10, "max_steps": 250, "eval_envs": 1, "changes": changes, "evals": evals,
+                "score": score, "train_seconds": 5}
+
+    rows = [(changes, paper) for rs in robofactory.ABLATIONS.values() for _, changes, paper in rs]
+    runs = [run("ablation", changes, i / 20) for i, (changes, _) in enumerate(rows)]
+    runs += [run("table", {}, 0.35), run("table", {}, 0.9, seed=1), run("table", {}, 0.05, kind="dp")]
+    text = robofactory.report({robofactory._key(r): r for r in runs}, args, "study")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["study.md", "study_ablations.png"]
+    # chunk 1 is the 7th setting (score 6/20 = 30 %), 20 episodes: SE sqrt(.3 * .7 / 20) = 10 points
+    assert "| chunk | 1 | 30 (±10) | 1 |" in text, text
+    assert "| history noise | 1/6 | 5 (±5) | 40 |" in text, text
+    assert "| reference (Table 1) | history noise 1/2, seed 0 | 35 (±11) | - |" in text, text
+    assert "seed 1 |" not in text  # seed 1 ran no ablation
