@@ -165,8 +165,10 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
     policy = _build_policy(ds, model_config(kind, args, **(changes or {})), kind, seed=seed)
     tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
                        ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
+    # one folder a run: the ablations' settings are in the name, so no run overwrites another's checkpoint
+    changed = "".join(f"-{k}{v:.4g}" if isinstance(v, float) else f"-{k}{v}" for k, v in sorted((changes or {}).items()))
     run_dir = args.work / "runs" / (f"{study}-{task}-{obs}{points if obs == 'point_cloud' else ''}-{kind}-{seed}"
-                                    f"-T{episode_cap(task, args)}")
+                                    f"-T{episode_cap(task, args)}{changed}")
     trainer = Trainer(policy, ds, tcfg, run_dir, progress=False)
     evals, train_s = [], 0.0
     for k in range(1, args.evals + 1):
