@@ -166,7 +166,7 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
     tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
                        ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
     # one folder a run: the ablations' settings are in the name, so no run overwrites another's checkpoint
-    changed = "".join(f"-{k}{v:.4g}" if isinstance(v, float) else f"-{k}{v}" for k, v in sorted((changes or {}).items()))
+    changed = "".join(f"-{c}" for c in _changes(changes or {}))
     run_dir = args.work / "runs" / (f"{study}-{task}-{obs}{points if obs == 'point_cloud' else ''}-{kind}-{seed}"
                                     f"-T{episode_cap(task, args)}{changed}")
     trainer = Trainer(policy, ds, tcfg, run_dir, progress=False)
@@ -189,8 +189,13 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
     return out
 
 
+def _changes(changes: dict) -> list[str]:
+    """A run's settings as ``name=value`` strings (floats to 4 digits), sorted: for its key and its folder."""
+    return [f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in sorted(changes.items())]
+
+
 def _key(r) -> str:
-    changes = ",".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in sorted(r["changes"].items()))
+    changes = ",".join(_changes(r["changes"]))
     # Runs of session 5 have no max_steps: they used 200-step episodes, short of the tasks' caps, in 2 envs.
     # The number of evaluation envs is in the key because it changes which episodes a seed evaluates.
     return (f"{r['study']}/{r['task']}/{r['obs']}{r['points']}/{r['kind']}/{changes}/seed{r['seed']}/steps{r['steps']}"
