@@ -62,6 +62,12 @@ ABLATIONS = {  # the paper's ablation tables on Lift Barrier (CDP3), success in 
     # 8 - ? - 8: n_valid 2 needs chunk 2 (chunks must tile n_valid)
     "valid targets (history 8, 8 redundant)": [(str(v), {"history": 8, "n_valid": v, "n_redundant": 8,
                                                           "chunk": min(4, v)}, p) for v, p in ((2, 0), (4, 6), (8, 33))],
+    # The paper's chunk table read the other way. Its method says "only the first chunk-size actions are
+    # utilized as the final predicted Target Actions", so its chunk may also be the number of actions executed
+    # an AR step; the chunk row above executes 8 whatever the chunk. Chunk 8 is the same run in both rows.
+    "chunk = actions executed (history 16, 4 redundant)": [
+        (str(c), {"chunk": c, "history": 16, "n_valid": c, "n_redundant": 4}, p)
+        for c, p in ((1, 1), (2, 5), (4, 35), (8, 40))],
 }
 
 
@@ -223,9 +229,10 @@ def _plan(args):
                 plan.append(("degraded", "lift-barrier", "point_cloud", 64, kind, seed, {}, True))
     elif args.command == "ablations":
         for seed in args.seeds:
+            settings = []  # a setting two tables share (chunk 8) is one run
             for rows in ABLATIONS.values():
-                for _, changes, _ in rows:
-                    plan.append(("ablation", "lift-barrier", "point_cloud", 128, "cdp", seed, changes, False))
+                settings += [changes for _, changes, _ in rows if changes not in settings]
+            plan += [("ablation", "lift-barrier", "point_cloud", 128, "cdp", seed, changes, False) for changes in settings]
     return plan
 
 
@@ -355,7 +362,9 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
         lines += ["## Ablations on Lift Barrier (CDP3, 128 points)\n",
                   "Each setting changes only what its row says from the model above (history 20, chunk 4, 8 + 4 "
                   "targets, history noise 1/2); the chunk rows use history 16 and 8 + 4 targets so that every "
-                  "chunk size tiles them. The reference row is Table 1's CDP3 run of the same seed (the "
+                  "chunk size tiles them, and execute 8 actions an AR step whatever the chunk; the rows "
+                  "'chunk = actions executed' execute one chunk an AR step (8 + 4 targets become c + 4), "
+                  "the other reading of the paper's chunk table. The reference row is Table 1's CDP3 run of the same seed (the "
                   "paper's RoboFactory setting, history noise 1/2). Success in % with the binomial standard "
                   "error of the run's score in brackets.\n",
                   "| ablation | setting | success % (per seed) | paper |", "|---|---|---|---|"]
