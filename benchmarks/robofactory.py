@@ -55,6 +55,12 @@ ABLATIONS = {  # the paper's ablation tables on Lift Barrier (CDP3), success in 
     # chunk must divide the history and n_valid: history 16, 8 + 4 targets
     "chunk": [(str(c), {"chunk": c, "history": 16, "n_valid": 8, "n_redundant": 4}, p)
               for c, p in ((1, 1), (2, 5), (4, 35), (8, 40))],
+    # The paper's chunk table read as the official code has it: there one number (n_action_steps) is both the
+    # history chunk and the actions an AR step executes, and the paper says "only the first chunk-size actions
+    # are utilized". The chunk row executes 8 whatever the chunk. Chunk 8 is the same run in both rows.
+    "chunk = actions executed (history 16, 4 redundant)": [
+        (str(c), {"chunk": c, "history": 16, "n_valid": c, "n_redundant": 4}, p)
+        for c, p in ((1, 1), (2, 5), (4, 35), (8, 40))],
     "history (targets 4 + 4)": [(str(L), {"history": L, "n_valid": 4, "n_redundant": 4}, p)
                                 for L, p in ((4, 0), (8, 0), (16, 36))],
     "history (targets 4 + 8)": [(str(L), {"history": L, "n_valid": 4, "n_redundant": 8}, p)
@@ -62,12 +68,6 @@ ABLATIONS = {  # the paper's ablation tables on Lift Barrier (CDP3), success in 
     # 8 - ? - 8: n_valid 2 needs chunk 2 (chunks must tile n_valid)
     "valid targets (history 8, 8 redundant)": [(str(v), {"history": 8, "n_valid": v, "n_redundant": 8,
                                                           "chunk": min(4, v)}, p) for v, p in ((2, 0), (4, 6), (8, 33))],
-    # The paper's chunk table read the other way. Its method says "only the first chunk-size actions are
-    # utilized as the final predicted Target Actions", so its chunk may also be the number of actions executed
-    # an AR step; the chunk row above executes 8 whatever the chunk. Chunk 8 is the same run in both rows.
-    "chunk = actions executed (history 16, 4 redundant)": [
-        (str(c), {"chunk": c, "history": 16, "n_valid": c, "n_redundant": 4}, p)
-        for c, p in ((1, 1), (2, 5), (4, 35), (8, 40))],
 }
 
 
