@@ -57,7 +57,8 @@ ABLATIONS = {  # the paper's ablation tables on Lift Barrier (CDP3), success in 
               for c, p in ((1, 1), (2, 5), (4, 35), (8, 40))],
     # The paper's chunk table read as the official code has it: there one number (n_action_steps) is both the
     # history chunk and the actions an AR step executes, and the paper says "only the first chunk-size actions
-    # are utilized". The chunk row executes 8 whatever the chunk. Chunk 8 is the same run in both rows.
+    # are utilized". The chunk row executes 8 whatever the chunk. Chunk 8 is the same run in both rows, chunk 4 the
+    # history-16 run of the 4 + 4 row.
     "chunk = actions executed (history 16, 4 redundant)": [
         (str(c), {"chunk": c, "history": 16, "n_valid": c, "n_redundant": 4}, p)
         for c, p in ((1, 1), (2, 5), (4, 35), (8, 40))],
@@ -71,11 +72,14 @@ ABLATIONS = {  # the paper's ablation tables on Lift Barrier (CDP3), success in 
 }
 
 
+# Table 1's CDP3 settings that a study may change: a change to the value already here is no change.
+BASE = dict(history=20, n_valid=8, n_redundant=4, chunk=4, history_noise=0.5)
+
+
 def model_config(kind: str, args, **changes) -> dict:
     """The model of every run: the paper's history / targets / chunk and RoboFactory's history noise 1/2,
     at a width and depth a 2-core CPU trains in minutes."""
-    cfg = dict(history=20, n_valid=8, n_redundant=4, chunk=4, history_noise=0.5, d_model=args.width,
-               n_layers=args.layers, n_heads=4, cyclic_period=64, dropout=0.1, num_inference_steps=10)
+    cfg = dict(BASE, d_model=args.width, n_layers=args.layers, n_heads=4, cyclic_period=64, dropout=0.1, num_inference_steps=10)
     cfg.update(changes)
     if kind == "dp":
         cfg["history"] = 0
@@ -196,8 +200,10 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
 
 
 def _changes(changes: dict) -> list[str]:
-    """A run's settings as ``name=value`` strings (floats to 4 digits), sorted: for its key and its folder."""
-    return [f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in sorted(changes.items())]
+    """A run's settings as ``name=value`` strings (floats to 4 digits), sorted, without those equal to
+    ``BASE``: for its key and its folder, so two spellings of one model are one run."""
+    return [f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in sorted(changes.items())
+            if BASE.get(k) != v]
 
 
 def _key(r) -> str:
@@ -231,7 +237,7 @@ def _plan(args):
         for seed in args.seeds:
             settings = []  # a setting two tables share (chunk 8) is one run
             for rows in ABLATIONS.values():
-                settings += [changes for _, changes, _ in rows if changes not in settings]
+                settings += [c for _, c, _ in rows if _changes(c) not in map(_changes, settings)]
             plan += [("ablation", "lift-barrier", "point_cloud", 128, "cdp", seed, changes, False) for changes in settings]
     return plan
 
@@ -374,7 +380,7 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
         groups = {}
         for title, rows in ABLATIONS.items():
             for label, changes, paper in rows:
-                cell = sorted((r for r in abl if r["changes"] == changes), key=lambda r: r["seed"])
+                cell = sorted((r for r in abl if _changes(r["changes"]) == _changes(changes)), key=lambda r: r["seed"])
                 if not cell:
                     continue
                 n = sum(e["episodes"] for e in cell[0]["evals"])
@@ -456,7 +462,8 @@ def main():
     torch.set_num_threads(2)
     name = "robofactory_quick" if args.quick else "robofactory"
     record = RESULTS / f"{name}_runs.json"
-    runs = json.loads(record.read_text()) if record.exists() else {}
+    # keyed anew: a record written before a key's format changed still finds its runs
+    runs = {_key(r): r for r in json.loads(record.read_text()).values()} if record.exists() else {}
     if args.command == "calibrate":
         args.seeds = args.seeds[:1]
         for obs in ("point_cloud", "pixels"):

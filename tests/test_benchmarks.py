@@ -127,3 +127,23 @@ def test_robofactory_report_tables_the_ablations_beside_the_paper_and_table_1s_r
     assert "| history noise | 1/6 | 5 (±5) | 40 |" in text, text
     assert "| reference (Table 1) | history noise 1/2, seed 0 | 35 (±11) | - |" in text, text
     assert "seed 1 |" not in text  # seed 1 ran no ablation
+
+
+def test_robofactory_ablations_run_each_model_once_whatever_its_spelling(monkeypatch):
+    """A setting two tables share (chunk 4 written out or left at Table 1's value) is one key and one
+    planned run."""
+    from argparse import Namespace
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    import robofactory
+
+    a = {"chunk": 4, "history": 16, "n_valid": 4, "n_redundant": 4}
+    b = {"history": 16, "n_valid": 4, "n_redundant": 4}
+    assert robofactory._changes(a) == robofactory._changes(b) == ["history=16", "n_valid=4"]
+    assert robofactory._changes({"history_noise": 1 / 6}) == ["history_noise=0.1667"]
+    args = Namespace(command="ablations", seeds=[0], steps=10, eval_envs=1, quick=False)
+    plan = robofactory._plan(args)
+    keys = [robofactory._planned_key(*p[:7], args) for p in plan]
+    assert len(keys) == len(set(keys))
+    models = {tuple(robofactory._changes(c)) for rows in robofactory.ABLATIONS.values() for _, c, _ in rows}
+    assert len(plan) == len(models) < sum(len(rows) for rows in robofactory.ABLATIONS.values())
