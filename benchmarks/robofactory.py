@@ -235,10 +235,11 @@ def _plan(args):
                 plan.append(("degraded", "lift-barrier", "point_cloud", 64, kind, seed, {}, True))
     elif args.command == "ablations":
         for seed in args.seeds:
-            settings = []  # a setting two tables share (chunk 8) is one run
+            settings = {}  # a model two tables share (chunk 8, 16-4-4, 8-4-8) is one run
             for rows in ABLATIONS.values():
-                settings += [c for _, c, _ in rows if _changes(c) not in map(_changes, settings)]
-            plan += [("ablation", "lift-barrier", "point_cloud", 128, "cdp", seed, changes, False) for changes in settings]
+                for _, changes, _ in rows:
+                    settings.setdefault(tuple(_changes(changes)), changes)
+            plan += [("ablation", "lift-barrier", "point_cloud", 128, "cdp", seed, c, False) for c in settings.values()]
     return plan
 
 
