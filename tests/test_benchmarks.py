@@ -127,6 +127,9 @@ def test_robofactory_report_tables_the_ablations_beside_the_paper_and_table_1s_r
     assert "| history noise | 1/6 | 5 (±5) | 40 |" in text, text
     assert "| reference (Table 1) | history noise 1/2, seed 0 | 35 (±11) | - |" in text, text
     assert "seed 1 |" not in text  # seed 1 ran no ablation
+    # Table 1: the sample std over seeds, and none for a cell of one seed (not "0.0")
+    assert "| lift-barrier | CDP3 | 35 (±11), 90 (±7) | 62.5 | 38.9 | 40 |" in text, text
+    assert "| lift-barrier | DP3 | 5 (±5) | 5.0 | - | 35 |" in text, text
 
 
 def test_robofactory_ablations_run_each_model_once_whatever_its_spelling(monkeypatch):
