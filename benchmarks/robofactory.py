@@ -324,8 +324,8 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
                 n = sum(e["episodes"] for e in cell[0]["evals"])
                 m, sd = _stats(xs)
                 per = ", ".join(f"{x:.0f} (±{_se(x / 100, n):.0f})" for x in xs)
-                sd = f"{sd:.1f}" if len(xs) > 1 else "-"  # one seed has no spread, not a spread of 0
-                lines.append(f"| {task} | {label} | {per} | {m:.1f} | {sd} | {PAPER_TABLE[(task, obs, kind)]} |")
+                spread = f"{sd:.1f}" if len(xs) > 1 else "-"  # one seed has no spread, not a spread of 0
+                lines.append(f"| {task} | {label} | {per} | {m:.1f} | {spread} | {PAPER_TABLE[(task, obs, kind)]} |")
         lines.append("")
     # 2. degraded observations
     deg = [r for r in rs if r["study"] == "degraded"]
