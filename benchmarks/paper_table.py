@@ -1,7 +1,7 @@
 """The paper's MetaWorld comparison at CPU scale: CDP vs DP (state), CDP3 vs DP3 (point clouds),
 and the degraded-observation study (point-cloud noise).
 
-    python benchmarks/paper_table.py [--steps 800] [--batch-size 32] [--threads 2] [--quick] [--report-only]
+    python benchmarks/paper_table.py [--steps 800] [--batch-size 32] [--seeds 0 1 2] [--quick] [--report-only]
 
 Both methods of a pair get the same demonstrations (10 per task from the
 scripted expert), encoder, model size, optimiser, steps and evaluation:
@@ -72,7 +72,7 @@ def run_one(task, obs, policy_kind, ds, args, work: Path, seed: int = 0) -> dict
         evals.append(r["success_rate"])
         return r
 
-    trainer = Trainer(policy, ds, tcfg, work / f"{task}-{obs}-{policy_kind}" + (f"-seed{seed}" if seed else ""),
+    trainer = Trainer(policy, ds, tcfg, work / (f"{task}-{obs}-{policy_kind}" + (f"-seed{seed}" if seed else "")),
                       progress=False)
     t0 = time.time()
     for k in range(1, args.evals + 1):
@@ -115,6 +115,7 @@ def main():
     if args.quick:
         args.steps, args.demos, args.max_steps, args.eval_episodes, args.evals, args.best = 4, 1, 60, 1, 1, 1
         args.tasks = ["reach"]
+        args.work = args.work.parent / "paper_table_quick"  # never resume a real run's checkpoints at 4 steps
     torch.set_num_threads(args.threads)
     name = "paper_table_quick" if args.quick else args.name
     record = RESULTS / f"{name}_runs.json"
@@ -138,31 +139,74 @@ def main():
     report(runs, args, name)
 
 
-def noise_goal(runs) -> list[str]:
-    """The issue's test: CDP3 keeps >= 80 % of its clean success at a noise level where DP3 loses half."""
+def noise_curves(runs) -> dict:
+    """(task, policy) -> (mean, std) success per noise level over the seeds that ran the sweep."""
+    out = {}
+    for task in NOISE_TASKS:
+        for kind in ("cdp", "dp"):
+            rs = [r for k, r in sorted(runs.items()) if _is_run(k, task, "point_cloud", kind) and "noise" in r]
+            if rs:
+                xs = {n: [r["noise"][str(n)] for r in rs] for n in NOISE_LEVELS}
+                out[task, kind] = ({n: sum(v) / len(v) for n, v in xs.items()}, {n: _std(v) for n, v in xs.items()},
+                                   len(rs))
+    return out
+
+
+def noise_goal(curves) -> list[str]:
+    """The issue's test, on the seed means: CDP3 keeps >= 80 % of its clean success at a noise level where DP3
+    loses half."""
     out = []
     for task in NOISE_TASKS:
-        c, d = runs.get(f"{task}/point_cloud/cdp"), runs.get(f"{task}/point_cloud/dp")
-        if not (c and d and "noise" in c and "noise" in d):
+        if (task, "cdp") not in curves or (task, "dp") not in curves:
             continue
-        c0, d0 = c["noise"]["0.0"], d["noise"]["0.0"]
-        halved = [n for n in NOISE_LEVELS[1:] if d0 > 0 and d["noise"][str(n)] <= d0 / 2]
+        c, d = curves[task, "cdp"][0], curves[task, "dp"][0]
+        c0, d0 = c[0.0], d[0.0]
+        halved = [n for n in NOISE_LEVELS[1:] if d0 > 0 and d[n] <= d0 / 2]
         if not halved:
             out.append(f"- {task}: DP3 never loses half of its clean success ({100 * d0:.0f} %) up to std "
                        f"{NOISE_LEVELS[-1]}, so the test has no level to compare at.")
             continue
         n = halved[0]
-        kept = c["noise"][str(n)] / c0 if c0 > 0 else float("nan")
+        kept = c[n] / c0 if c0 > 0 else float("nan")
         verdict = "met" if c0 > 0 and kept >= 0.8 else "not met"
-        out.append(f"- {task}: DP3 halves first at std {n} ({100 * d0:.0f} -> {100 * d['noise'][str(n)]:.0f} %); "
-                   f"CDP3 there: {100 * c0:.0f} -> {100 * c['noise'][str(n)]:.0f} % "
+        out.append(f"- {task}: DP3 halves first at std {n} ({100 * d0:.0f} -> {100 * d[n]:.0f} %); "
+                   f"CDP3 there: {100 * c0:.0f} -> {100 * c[n]:.0f} % "
                    f"({'no clean success to keep' if c0 == 0 else f'{kept:.0%} kept'}): goal {verdict}.")
-    return ["\nGoal (CDP3 keeps >= 80 % of its clean success where DP3 loses half):\n", *out, ""] if out else []
+    return ["\nGoal (CDP3 keeps >= 80 % of its clean success where DP3 loses half; seed means):\n", *out, ""] \
+        if out else []
+
+
+# Two-sided 95 % critical values of Student's t: with 3 seeds a paired difference needs 4.3 standard errors.
+T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
+
+
+def _is_run(key, task, obs, kind) -> bool:
+    return key == f"{task}/{obs}/{kind}" or key.startswith(f"{task}/{obs}/{kind}/seed")
+
+
+def _std(xs) -> float:
+    m = sum(xs) / len(xs)
+    return (sum((x - m) ** 2 for x in xs) / (len(xs) - 1)) ** 0.5 if len(xs) > 1 else 0.0
+
+
+def paired_difference(runs, task, obs):
+    """CDP minus DP over the seeds both ran (a seed gives both the same demonstrations and evaluation episodes,
+    so the difference is paired): (mean, standard error, seeds, verdict), in points of success."""
+    by_seed = {kind: {r["seed"]: 100 * r["score"] for k, r in runs.items() if _is_run(k, task, obs, kind)}
+               for kind in ("cdp", "dp")}
+    both = sorted(set(by_seed["cdp"]) & set(by_seed["dp"]))
+    if len(both) < 2:
+        return None
+    ds = [by_seed["cdp"][s] - by_seed["dp"][s] for s in both]
+    m, se = sum(ds) / len(ds), _std(ds) / len(ds) ** 0.5
+    t = T95.get(len(ds) - 1, 1.96)
+    verdict = ("CDP ahead" if m > t * se else "DP ahead" if m < -t * se else "within the spread")
+    return m, se, both, verdict
 
 
 def report(runs, args, name):
     def seeds(task, obs, kind):
-        return [runs[k] for k in sorted(runs) if k == f"{task}/{obs}/{kind}" or k.startswith(f"{task}/{obs}/{kind}/seed")]
+        return [runs[k] for k in sorted(runs) if _is_run(k, task, obs, kind)]
 
     def score(task, obs, kind):
         rs = seeds(task, obs, kind)
@@ -176,9 +220,7 @@ def report(runs, args, name):
             r = rs[0]
             return f"{100 * r['score']:.0f} ({100 * min(r['evals']):.0f}-{100 * max(r['evals']):.0f})"
         xs = [100 * r["score"] for r in rs]
-        m = sum(xs) / len(xs)
-        sd = (sum((x - m) ** 2 for x in xs) / (len(xs) - 1)) ** 0.5
-        return f"{m:.0f} ± {sd:.0f} ({', '.join(f'{x:.0f}' for x in xs)})"
+        return f"{sum(xs) / len(xs):.0f} ± {_std(xs):.0f} ({', '.join(f'{x:.0f}' for x in xs)})"
 
     lines = ["# MetaWorld: CDP vs DP, CDP3 vs DP3 (CPU scale)\n", header(),
              f"- budget: {args.demos} expert demos per task, episodes of {args.max_steps} steps; model width 128, "
@@ -186,7 +228,8 @@ def report(runs, args, name):
              f"{args.steps} steps at batch {args.batch_size}, AdamW lr {args.lr}, EMA; point clouds of "
              f"{args.num_points} points (+ 4-d robot state)",
              f"- runs made (and resumed) with `python paper_table.py --steps {args.steps} --batch-size "
-             f"{args.batch_size}" + ("" if name == "paper_table" else f" --name {name} --tasks {' '.join(args.tasks)}"
+             f"{args.batch_size}" + ("" if args.seeds == [0] else f" --seeds {' '.join(map(str, args.seeds))}")
+             + ("" if name == "paper_table" else f" --name {name} --tasks {' '.join(args.tasks)}"
                                      f" --obs {' '.join(args.obs)}") + "` in `benchmarks/`; "
              "`--report-only` with the same arguments rewrites this table from "
              f"[{name}_runs.json]({name}_runs.json)",
@@ -205,38 +248,51 @@ def report(runs, args, name):
         wins["point_cloud"] += c3 is not None and d3 is not None and c3 >= d3
         lines.append(f"| {task} | {cell(task, 'state', 'cdp')} | {cell(task, 'state', 'dp')} | {pc} / {pd} | "
                      f"{cell(task, 'point_cloud', 'cdp')} | {cell(task, 'point_cloud', 'dp')} | {pc3} / {pd3} |")
-    done = len(runs)
-    total = 2 * len(args.obs) * len(args.tasks) * len(args.seeds)
+    planned = {run_key(t, o, k, sd) for t in args.tasks for o in args.obs for k in ("cdp", "dp") for sd in args.seeds}
+    done, total = len(planned & set(runs)), len(planned)
     n = len(args.tasks)
     claims = ([f"CDP >= DP on {wins['state']} of {n} tasks (goal: 3 of 4)"] if "state" in args.obs else []) + \
              ([f"CDP3 >= DP3 on {wins['point_cloud']} of {n}"] if "point_cloud" in args.obs else [])
     lines.append("\n" + "; ".join(claims) + f" ({done} of {total} runs done"
                  + ("" if done == total else "; '-' = not run yet: the same command resumes") + ").\n")
-    noisy = {k: v for k, v in runs.items() if "noise" in v}
-    if noisy:
+    pairs = [(task, obs, paired_difference(runs, task, obs)) for obs in args.obs for task in args.tasks]
+    pairs = [(task, obs, p) for task, obs, p in pairs if p]
+    if pairs:
+        lines += ["## Which comparisons survive the seed spread\n",
+                  "CDP minus DP (CDP3 minus DP3) in points, paired by seed (a seed gives both methods the same "
+                  "demonstrations and evaluation episodes), with its standard error over seeds; a difference "
+                  "survives when it is beyond Student's t at 95 % (4.3 standard errors with 3 seeds).\n",
+                  "| task | observation | difference | standard error | seeds | verdict |", "|---|---|---|---|---|---|"]
+        for task, obs, (m, se, both, verdict) in pairs:
+            lines.append(f"| {task} | {obs} | {m:+.1f} | {se:.1f} | {', '.join(map(str, both))} | {verdict} |")
+        lines.append("")
+    curves = noise_curves(runs)
+    if curves:
         lines += ["## Point-cloud noise (trained on clean clouds, final checkpoint)\n",
-                  "| task | method | " + " | ".join(f"std {n}" for n in NOISE_LEVELS) + " |",
-                  "|---|---|" + "---|" * len(NOISE_LEVELS)]
-        for key, r in sorted(noisy.items()):
-            label = "CDP3" if r["policy"] == "cdp" else "DP3"
-            lines.append(f"| {r['task']} | {label} | " + " | ".join(f"{100 * r['noise'][str(n)]:.0f}" for n in NOISE_LEVELS) + " |")
+                  "Success in % at each noise std (m); with several seeds, mean ± std over seeds.\n",
+                  "| task | method | seeds | " + " | ".join(f"std {n}" for n in NOISE_LEVELS) + " |",
+                  "|---|---|---|" + "---|" * len(NOISE_LEVELS)]
+        for (task, kind), (mean, sd, k) in curves.items():
+            label = "CDP3" if kind == "cdp" else "DP3"
+            lines.append(f"| {task} | {label} | {k} | " + " | ".join(
+                f"{100 * mean[n]:.0f}" + (f" ± {100 * sd[n]:.0f}" if k > 1 else "") for n in NOISE_LEVELS) + " |")
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(5, 4))
-        for key, r in sorted(noisy.items()):
-            label = f"{r['task']} {'CDP3' if r['policy'] == 'cdp' else 'DP3'}"
-            ax.plot(NOISE_LEVELS, [100 * r["noise"][str(n)] for n in NOISE_LEVELS],
-                    "o-" if r["policy"] == "cdp" else "s--", label=label)
+        for (task, kind), (mean, sd, k) in curves.items():
+            ax.errorbar(NOISE_LEVELS, [100 * mean[n] for n in NOISE_LEVELS], yerr=[100 * sd[n] for n in NOISE_LEVELS],
+                        fmt="o-" if kind == "cdp" else "s--", capsize=3,
+                        label=f"{task} {'CDP3' if kind == 'cdp' else 'DP3'} ({k} seed{'s' if k > 1 else ''})")
         ax.set_xlabel("point-cloud noise std (m)")
         ax.set_ylabel("success (%)")
         ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(RESULTS / f"{name}_noise.png", dpi=120)
         lines.append(f"\n![noise]({name}_noise.png)\n")
-        lines += noise_goal(runs)
+        lines += noise_goal(curves)
     lines.append("\nPer-run details (every evaluation, seconds, final loss): "
                  f"[{name}_runs.json]({name}_runs.json).\n")
     (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")

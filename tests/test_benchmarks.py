@@ -150,3 +150,59 @@ def test_robofactory_ablations_run_each_model_once_whatever_its_spelling(monkeyp
     assert len(keys) == len(set(keys))
     models = {tuple(robofactory._changes(c)) for rows in robofactory.ABLATIONS.values() for _, c, _ in rows}
     assert len(plan) == len(models) < sum(len(rows) for rows in robofactory.ABLATIONS.values())
+
+
+def test_paper_table_runs_a_seed_and_resumes(tmp_path):
+    """A seed other than 0 names its own data, checkpoints and record key (its work folder once failed to join)."""
+    import json
+
+    record = BENCH / "results" / "paper_table_quick_runs.json"
+    record.unlink(missing_ok=True)
+    cmd = [sys.executable, "paper_table.py", "--quick", "--seeds", "1", "--obs", "state", "--work",
+           str(tmp_path / "paper_table")]
+    proc = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = json.loads(record.read_text())
+    assert sorted(runs) == ["reach/state/cdp/seed1", "reach/state/dp/seed1"]
+    assert {r["seed"] for r in runs.values()} == {1}
+    assert (tmp_path / "paper_table_quick" / "data" / "reach-state-seed1" / "meta.json").exists()
+    assert (tmp_path / "paper_table_quick" / "reach-state-cdp-seed1").is_dir()
+    again = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "reach/state/cdp/seed1 {" not in again.stdout  # nothing retrained
+    assert json.loads(record.read_text()) == runs
+
+
+def test_paper_table_report_pairs_seeds_and_averages_the_noise_curves(tmp_path, monkeypatch):
+    """Three seeds: a paired difference beyond t's 95 % survives, one inside its spread does not; the noise
+    curves and the goal use the seed means."""
+    from argparse import Namespace
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    import paper_table
+
+    monkeypatch.setattr(paper_table, "RESULTS", tmp_path)
+    scores = {("reach", "state"): ((0.80, 0.85, 0.90), (0.20, 0.30, 0.25)),  # +60 +- 2.9: survives
+              ("disassemble", "state"): ((0.50, 0.10, 0.60), (0.30, 0.40, 0.20)),  # +10 +- 21: inside the spread
+              ("reach", "point_cloud"): ((0.4, 0.4, 0.4), (0.4, 0.4, 0.4))}
+    runs = {}
+    for (task, obs), (cdp, dp) in scores.items():
+        for kind, xs in (("cdp", cdp), ("dp", dp)):
+            for seed, x in enumerate(xs):
+                r = {"task": task, "obs": obs, "policy": kind, "seed": seed, "evals": [x, x, x], "score": x}
+                if obs == "point_cloud":  # DP3 halves at 2 cm in the mean only (seed 2 alone would not)
+                    drop = {"cdp": (1.0, 0.9, 0.9, 0.5), "dp": (1.0, 0.8, (0.3, 0.3, 0.6)[seed], 0.1)}[kind]
+                    r["noise"] = {str(n): x * f for n, f in zip(paper_table.NOISE_LEVELS, drop)}
+                runs[paper_table.run_key(task, obs, kind, seed)] = r
+    args = Namespace(steps=10, batch_size=4, lr=1e-3, demos=2, max_steps=50, num_points=128, eval_episodes=20,
+                     evals=3, best=2, tasks=["disassemble", "reach"], seeds=[0, 1, 2], obs=["state", "point_cloud"])
+    paper_table.report(runs, args, "study")
+    text = (tmp_path / "study.md").read_text()
+    assert "--seeds 0 1 2" in text
+    assert "| reach | 85 ± 5 (80, 85, 90) | 25 ± 5 (20, 30, 25) |" in text, text
+    assert "| reach | state | +60.0 | 2.9 | 0, 1, 2 | CDP ahead |" in text, text
+    assert "| disassemble | state | +10.0 | 20.8 | 0, 1, 2 | within the spread |" in text, text
+    assert "| reach | point_cloud | +0.0 | 0.0 | 0, 1, 2 | within the spread |" in text, text
+    assert "| reach | DP3 | 3 | 40 ± 0 | 32 ± 0 | 16 ± 7 | 4 ± 0 |" in text, text
+    assert "reach: DP3 halves first at std 0.02 (40 -> 16 %); CDP3 there: 40 -> 36 % (90% kept): goal met" in text
+    assert "18 of 24 runs done" in text
+    assert (tmp_path / "study_noise.png").stat().st_size > 1000
