@@ -191,8 +191,8 @@ def _std(xs) -> float:
 
 def paired_difference(runs, task, obs):
     """CDP minus DP over the seeds both ran (a seed gives both the same demonstrations and evaluation episodes,
-    so the difference is paired): (mean, standard error, seeds, verdict), in points of success."""
-    by_seed = {kind: {r["seed"]: 100 * r["score"] for k, r in runs.items() if _is_run(k, task, obs, kind)}
+    so the difference is paired): (mean, standard error, seeds, seeds CDP is ahead in, verdict), in points."""
+    by_seed = {kind: {r.get("seed", 0): 100 * r["score"] for k, r in runs.items() if _is_run(k, task, obs, kind)}
                for kind in ("cdp", "dp")}
     both = sorted(set(by_seed["cdp"]) & set(by_seed["dp"]))
     if len(both) < 2:
@@ -201,7 +201,7 @@ def paired_difference(runs, task, obs):
     m, se = sum(ds) / len(ds), _std(ds) / len(ds) ** 0.5
     t = T95.get(len(ds) - 1, 1.96)
     verdict = ("CDP ahead" if m > t * se else "DP ahead" if m < -t * se else "within the spread")
-    return m, se, both, verdict
+    return m, se, both, sum(d > 0 for d in ds), verdict
 
 
 def report(runs, args, name):
@@ -262,9 +262,11 @@ def report(runs, args, name):
                   "CDP minus DP (CDP3 minus DP3) in points, paired by seed (a seed gives both methods the same "
                   "demonstrations and evaluation episodes), with its standard error over seeds; a difference "
                   "survives when it is beyond Student's t at 95 % (4.3 standard errors with 3 seeds).\n",
-                  "| task | observation | difference | standard error | seeds | verdict |", "|---|---|---|---|---|---|"]
-        for task, obs, (m, se, both, verdict) in pairs:
-            lines.append(f"| {task} | {obs} | {m:+.1f} | {se:.1f} | {', '.join(map(str, both))} | {verdict} |")
+                  "| task | observation | difference | standard error | seeds | CDP ahead in | verdict |",
+                  "|---|---|---|---|---|---|---|"]
+        for task, obs, (m, se, both, ahead, verdict) in pairs:
+            lines.append(f"| {task} | {obs} | {m:+.1f} | {se:.1f} | {', '.join(map(str, both))} | "
+                         f"{ahead} of {len(both)} | {verdict} |")
         lines.append("")
     curves = noise_curves(runs)
     if curves:

@@ -192,6 +192,8 @@ def test_paper_table_report_pairs_seeds_and_averages_the_noise_curves(tmp_path, 
                 if obs == "point_cloud":  # DP3 halves at 2 cm in the mean only (seed 2 alone would not)
                     drop = {"cdp": (1.0, 0.9, 0.9, 0.5), "dp": (1.0, 0.8, (0.3, 0.3, 0.6)[seed], 0.1)}[kind]
                     r["noise"] = {str(n): x * f for n, f in zip(paper_table.NOISE_LEVELS, drop)}
+                if seed == 0:
+                    del r["seed"]  # seed 0's runs were recorded before seeds varied
                 runs[paper_table.run_key(task, obs, kind, seed)] = r
     args = Namespace(steps=10, batch_size=4, lr=1e-3, demos=2, max_steps=50, num_points=128, eval_episodes=20,
                      evals=3, best=2, tasks=["disassemble", "reach"], seeds=[0, 1, 2], obs=["state", "point_cloud"])
@@ -199,9 +201,9 @@ def test_paper_table_report_pairs_seeds_and_averages_the_noise_curves(tmp_path, 
     text = (tmp_path / "study.md").read_text()
     assert "--seeds 0 1 2" in text
     assert "| reach | 85 ± 5 (80, 85, 90) | 25 ± 5 (20, 30, 25) |" in text, text
-    assert "| reach | state | +60.0 | 2.9 | 0, 1, 2 | CDP ahead |" in text, text
-    assert "| disassemble | state | +10.0 | 20.8 | 0, 1, 2 | within the spread |" in text, text
-    assert "| reach | point_cloud | +0.0 | 0.0 | 0, 1, 2 | within the spread |" in text, text
+    assert "| reach | state | +60.0 | 2.9 | 0, 1, 2 | 3 of 3 | CDP ahead |" in text, text
+    assert "| disassemble | state | +10.0 | 20.8 | 0, 1, 2 | 2 of 3 | within the spread |" in text, text
+    assert "| reach | point_cloud | +0.0 | 0.0 | 0, 1, 2 | 0 of 3 | within the spread |" in text, text
     assert "| reach | DP3 | 3 | 40 ± 0 | 32 ± 0 | 16 ± 7 | 4 ± 0 |" in text, text
     assert "reach: DP3 halves first at std 0.02 (40 -> 16 %); CDP3 there: 40 -> 36 % (90% kept): goal met" in text
     assert "18 of 24 runs done" in text
