@@ -261,7 +261,7 @@ def report(runs, args, name):
         lines += ["## Which comparisons survive the seed spread\n",
                   "CDP minus DP (CDP3 minus DP3) in points, paired by seed (a seed gives both methods the same "
                   "demonstrations and evaluation episodes), with its standard error over seeds; a difference "
-                  "survives when it is beyond Student's t at 95 % (4.3 standard errors with 3 seeds).\n",
+                  "survives when it is beyond Student's t at 95 % (4.3 standard errors with 3 seeds, 12.7 with 2).\n",
                   "| task | observation | difference | standard error | seeds | CDP ahead in | verdict |",
                   "|---|---|---|---|---|---|---|"]
         for task, obs, (m, se, both, ahead, verdict) in pairs:
