@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import time
 from pathlib import Path
 
@@ -147,7 +148,7 @@ def noise_curves(runs) -> dict:
             rs = [r for k, r in sorted(runs.items()) if _is_run(k, task, "point_cloud", kind) and "noise" in r]
             if rs:
                 xs = {n: [r["noise"][str(n)] for r in rs] for n in NOISE_LEVELS}
-                out[task, kind] = ({n: sum(v) / len(v) for n, v in xs.items()}, {n: _std(v) for n, v in xs.items()},
+                out[task, kind] = ({n: statistics.mean(v) for n, v in xs.items()}, {n: _std(v) for n, v in xs.items()},
                                    len(rs))
     return out
 
@@ -185,8 +186,7 @@ def _is_run(key, task, obs, kind) -> bool:
 
 
 def _std(xs) -> float:
-    m = sum(xs) / len(xs)
-    return (sum((x - m) ** 2 for x in xs) / (len(xs) - 1)) ** 0.5 if len(xs) > 1 else 0.0
+    return statistics.stdev(xs) if len(xs) > 1 else 0.0
 
 
 def paired_difference(runs, task, obs):
@@ -198,7 +198,7 @@ def paired_difference(runs, task, obs):
     if len(both) < 2:
         return None
     ds = [by_seed["cdp"][s] - by_seed["dp"][s] for s in both]
-    m, se = sum(ds) / len(ds), _std(ds) / len(ds) ** 0.5
+    m, se = statistics.mean(ds), _std(ds) / len(ds) ** 0.5
     t = T95.get(len(ds) - 1, 1.96)
     verdict = ("CDP ahead" if m > t * se else "DP ahead" if m < -t * se else "within the spread")
     return m, se, both, sum(d > 0 for d in ds), verdict
@@ -220,7 +220,7 @@ def report(runs, args, name):
             r = rs[0]
             return f"{100 * r['score']:.0f} ({100 * min(r['evals']):.0f}-{100 * max(r['evals']):.0f})"
         xs = [100 * r["score"] for r in rs]
-        return f"{sum(xs) / len(xs):.0f} ± {_std(xs):.0f} ({', '.join(f'{x:.0f}' for x in xs)})"
+        return f"{statistics.mean(xs):.0f} ± {_std(xs):.0f} ({', '.join(f'{x:.0f}' for x in xs)})"
 
     lines = ["# MetaWorld: CDP vs DP, CDP3 vs DP3 (CPU scale)\n", header(),
              f"- budget: {args.demos} expert demos per task, episodes of {args.max_steps} steps; model width 128, "
