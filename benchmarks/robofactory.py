@@ -239,6 +239,14 @@ def _plan(args):
             for rows in ABLATIONS.values():
                 for _, changes, _ in rows:
                     settings.setdefault(tuple(_changes(changes)), changes)
+            chosen = getattr(args, "settings", None)
+            if chosen:  # a further seed for some settings only; spelled as the record keys spell them
+                named = {",".join(k): c for k, c in settings.items()}
+                unknown = sorted(set(chosen) - set(named))
+                if unknown:
+                    raise SystemExit(f"--settings: no ablation is spelled {unknown}; the settings are "
+                                     f"{sorted(named)}")
+                settings = {k: c for k, c in settings.items() if ",".join(k) in chosen}
             plan += [("ablation", "lift-barrier", "point_cloud", 128, "cdp", seed, c, False) for c in settings.values()]
     return plan
 
@@ -452,6 +460,9 @@ def main():
     p.add_argument("--layers", type=int, default=2)
     p.add_argument("--work", type=Path, default=Path("outputs/robofactory"))
     p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
+    p.add_argument("--settings", nargs="*", default=None,
+                   help="ablations only: run just these settings, spelled as in the record's keys "
+                        "(e.g. history=16,n_valid=4); default: all of them")
     p.add_argument("--dry-run", action="store_true", help="say how many runs are left and what they would cost")
     args = p.parse_args()
     if args.seeds is None:

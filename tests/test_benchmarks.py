@@ -152,6 +152,23 @@ def test_robofactory_ablations_run_each_model_once_whatever_its_spelling(monkeyp
     assert len(plan) == len(models) < sum(len(rows) for rows in robofactory.ABLATIONS.values())
 
 
+def test_robofactory_ablations_can_run_a_further_seed_for_named_settings_only(monkeypatch):
+    """`--settings` keeps just the named models (in the record keys' spelling) and names a misspelt one."""
+    from argparse import Namespace
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    import robofactory
+
+    args = Namespace(command="ablations", seeds=[1], steps=10, eval_envs=1, quick=False,
+                     settings=["history=16,n_valid=4", "history=8,n_redundant=8"])
+    plan = robofactory._plan(args)
+    assert sorted(",".join(robofactory._changes(p[6])) for p in plan) == sorted(args.settings)
+    assert {p[5] for p in plan} == {1}
+    args.settings = ["history=16,n_valid=4", "history=99"]
+    with pytest.raises(SystemExit, match=r"history=99"):
+        robofactory._plan(args)
+
+
 def test_paper_table_runs_a_seed_and_resumes(tmp_path):
     """A seed other than 0 names its own data, checkpoints and record key (its work folder once failed to join)."""
     import json
