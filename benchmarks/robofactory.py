@@ -397,7 +397,7 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
                 xs = [100 * r["score"] for r in cell]
                 lines.append(f"| {title} | {label} | {', '.join(f'{x:.0f} (±{_se(x / 100, n):.0f})' for x in xs)} "
                              f"| {paper} |")
-                groups.setdefault(title, []).append((label, sum(xs) / len(xs), _se(sum(xs) / len(xs) / 100, n), paper))
+                groups.setdefault(title, []).append((label, sum(xs) / len(xs), _se(sum(xs) / len(xs) / 100, n * len(xs)), paper))
         for r in sorted(ref, key=lambda r: r["seed"]):
             n = sum(e["episodes"] for e in r["evals"])
             lines.append(f"| reference (Table 1) | history noise 1/2, seed {r['seed']} | {100 * r['score']:.0f} "
