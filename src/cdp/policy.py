@@ -253,7 +253,7 @@ class CausalDiffusionPolicy(TensorDictSequential):
         layout first. Returns a tensordict with ``"loss"``.
         """
         if is_window_sample(batch):
-            batch = assemble_windows(batch, self.config, self.obs_keys)
+            batch = assemble_windows(batch, self.config, obs_shapes=self.obs_shapes)
         cfg = self.config
         B = batch.batch_size[0]
         targets = batch.get(ACTION)

@@ -360,7 +360,7 @@ class Trainer:
             raw = storage.get(index)
         for key, value in info.items():
             raw.set(key, value)
-        return assemble_windows(raw, self.policy.config, self.policy.obs_keys).to(self.device)
+        return assemble_windows(raw, self.policy.config, obs_shapes=self.policy.obs_shapes).to(self.device)
 
     # -- checkpoints -----------------------------------------------------------
     def state(self) -> dict:

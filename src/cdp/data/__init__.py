@@ -13,8 +13,8 @@ padding as the env's ``CatFrames``.
 """
 from .collect import DropActorState, collect_demos, fit_normalizer, state_free_replay_buffer, windows_buffer
 from .storage import DatasetError, DemoDataset, dataset_size_bytes
-from .windows import WindowSampler, assemble_windows, episode_bounds
+from .windows import EpisodeIndex, WindowSampler, assemble_windows, index_episodes
 
 __all__ = ["DropActorState", "state_free_replay_buffer", "DemoDataset", "WindowSampler", "assemble_windows",
-           "episode_bounds", "collect_demos", "fit_normalizer", "DatasetError", "dataset_size_bytes",
+           "index_episodes", "EpisodeIndex", "collect_demos", "fit_normalizer", "DatasetError", "dataset_size_bytes",
            "windows_buffer"]

@@ -134,6 +134,7 @@ class DemoDataset:
         for key in ("action", "episode", "step"):
             if key not in frames.keys():
                 raise DatasetError(f"dataset frames need an {key!r} entry (have {list(frames.keys())})")
+        check_contiguous(frames.get("episode"), frames.get("step"))
         self.frames = frames
         self.meta = dict(meta)
 
@@ -294,7 +295,35 @@ class DemoDataset:
         frames = TensorDict({}, batch_size=[n])
         for key, value in columns.items():
             frames.set(key, value)
+        if "episode" in frames.keys() and "step" in frames.keys():
+            check_contiguous(frames.get("episode"), frames.get("step"), str(path))
+            found = int(torch.unique(frames.get("episode")).numel())
+            if meta.get("episodes") is not None and found != meta["episodes"]:
+                raise DatasetError(f"{path / META}: says {meta['episodes']} episodes, the frames hold {found}")
         return cls(frames, meta)
+
+
+def check_contiguous(episode: torch.Tensor, step: torch.Tensor, where="dataset") -> None:
+    """A dataset keeps each episode's frames together, in step order (steps counting up by one):
+    the windows read them so, and a file that says otherwise is refused, naming the episode."""
+    episode, step = episode.reshape(-1), step.reshape(-1)
+    n = episode.shape[0]
+    if n == 0:
+        return
+    change = torch.ones(n, dtype=torch.bool)
+    change[1:] = episode[1:] != episode[:-1]
+    runs = episode[change]
+    ids, counts = torch.unique(runs, return_counts=True)
+    if (counts > 1).any():
+        e = int(ids[counts > 1][0])
+        at = (episode == e).nonzero().squeeze(-1)
+        raise DatasetError(f"{where}: episode {e}'s frames are not contiguous (frames {int(at[0])}, ..., "
+                           f"{int(at[-1])} with others between): keep each episode's frames together, in step order")
+    bad = (~change[1:]) & (step[1:] != step[:-1] + 1)
+    if bad.any():
+        i = int(bad.nonzero()[0, 0])
+        raise DatasetError(f"{where}: episode {int(episode[i])}: steps {int(step[i])}, {int(step[i + 1])} at frames "
+                           f"{i}, {i + 1} are not consecutive: keep each episode's frames in step order")
 
 
 def _read_meta(path: Path) -> dict:
