@@ -172,9 +172,21 @@ def cmd_collect(args):
     return ds
 
 
+def _key_pairs(pairs, flag: str) -> dict:
+    out = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise CLIError(f"{flag} takes SOURCE=KEY, got {pair!r}")
+        src, dst = pair.split("=", 1)
+        if src in out:
+            raise CLIError(f"{flag} {src}: given twice")
+        out[src] = dst
+    return out
+
+
 def cmd_import(args):
     from .data import dataset_size_bytes
-    from .data.external import from_minari
+    from .data.external import check_against_env, from_hdf5, from_lerobot, from_minari, from_zarr
 
     if args.env is not None:
         from .envs import _lookup
@@ -185,11 +197,27 @@ def cmd_import(args):
             raise CLIError(str(err)) from None
     if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
         raise CLIError(f"--out {args.out} exists and is not empty; cdp never writes over a folder's files")
+    key_map = _key_pairs(args.map, "--map")
+    if key_map and not args.lerobot:
+        raise CLIError("--map renames LeRobot columns; zarr and HDF5 arrays keep their names (choose with --obs-keys)")
     _check_dataset_out(args.out)
-    ds = from_minari(args.minari, env=args.env, obs=args.obs, local=args.local)
+    if args.minari:
+        ds, what = from_minari(args.minari, env=args.env, obs=args.obs or "state", local=args.local), f"Minari's {args.minari}"
+    elif args.lerobot:
+        ds = from_lerobot(args.lerobot, env=args.env, obs=args.obs, key_map=key_map, obs_keys=args.obs_keys,
+                          revision=args.revision)
+        what = f"LeRobot's {args.lerobot}"
+    elif args.zarr:
+        ds, what = from_zarr(args.zarr, env=args.env, obs=args.obs or "state", obs_keys=args.obs_keys), f"{args.zarr}"
+    else:
+        ds, what = from_hdf5(args.hdf5, env=args.env, obs=args.obs or "state", obs_keys=args.obs_keys), f"{args.hdf5}"
+    if args.env is not None:
+        check_against_env(ds, args.env, ds.meta["obs"])
     ds.save(args.out)
-    print(f"imported {ds.n_episodes} episodes ({len(ds)} frames) of Minari's {args.minari}; "
-          f"{dataset_size_bytes(args.out) / 1e6:.1f} MB on disk at {args.out}")
+    shapes = ", ".join(f"{k} {list(ds.frames.get(k).shape[1:])} {str(ds.frames.get(k).dtype).removeprefix('torch.')}"
+                       for k in ds.obs_keys)
+    print(f"imported {ds.n_episodes} episodes ({len(ds)} frames) of {what}: {shapes}; action "
+          f"[{ds.action_dim}]; {dataset_size_bytes(args.out) / 1e6:.1f} MB on disk at {args.out}")
     return ds
 
 
@@ -218,14 +246,13 @@ def cmd_train(args, extra_eval=None):
     dataset = DemoDataset.load(args.data)
     env_name = args.env or preset.get("env") or dataset.meta.get("env")
     obs = args.obs or preset.get("obs") or dataset.meta.get("obs", "state")
-    if env_name is None:
-        raise CLIError("give --env (or a --preset or a dataset that names one)")
-    from .envs import _lookup
+    if env_name is not None:
+        from .envs import _lookup
 
-    try:
-        _lookup(env_name)
-    except ValueError as err:
-        raise CLIError(str(err)) from None
+        try:
+            _lookup(env_name)
+        except ValueError as err:
+            raise CLIError(str(err)) from None
     model, train = dict(preset["model"]), dict(preset["train"])
     _overrides(args.set, model, train)
     _at_least("--steps", args.steps, 1)
@@ -242,9 +269,10 @@ def cmd_train(args, extra_eval=None):
         raise CLIError(f"dataset {args.data} was made on {dataset.meta['env']}, not {env_name}")
     if dataset.meta.get("obs") not in (None, obs):
         raise CLIError(f"dataset {args.data} holds {dataset.meta['obs']!r} observations, not {obs!r}")
-    env_action_dim = _env_action_dim(env_name)
-    if dataset.action_dim != env_action_dim:
-        raise CLIError(f"dataset {args.data} has {dataset.action_dim}-d actions; {env_name} acts in {env_action_dim}")
+    if env_name is not None:
+        env_action_dim = _env_action_dim(env_name)
+        if dataset.action_dim != env_action_dim:
+            raise CLIError(f"dataset {args.data} has {dataset.action_dim}-d actions; {env_name} acts in {env_action_dim}")
     out = Path(args.out)
     ckpt = out / CHECKPOINT
     if int(os.environ.get("RANK", "0")) != 0:  # under torchrun, rank 0 owns the folder
@@ -265,14 +293,19 @@ def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt):
     policy = _build_policy(dataset, config.to_dict(), args.policy, seed=tcfg.seed)
     eval_cfg = preset.get("eval", {})
     eval_episodes = args.eval_episodes if args.eval_episodes is not None else eval_cfg.get("episodes", tcfg.eval_episodes)
-    eval_steps = eval_cfg.get("max_steps") or eval_max_steps(env_name, dataset.meta.get("max_steps", tcfg.eval_max_steps))
+    if env_name is None:  # an imported dataset for no registered env: shapes come from the dataset
+        if args.eval_episodes:
+            raise CLIError(f"--eval-episodes needs --env: {args.data} names no env to evaluate in")
+        eval_episodes, eval_steps = 0, None
+    else:
+        eval_steps = eval_cfg.get("max_steps") or eval_max_steps(env_name, dataset.meta.get("max_steps", tcfg.eval_max_steps))
     env_kwargs = dataset.meta.get("env_kwargs", {})
 
     def eval_fn(p):
         return evaluate(p, env_name, obs, episodes=eval_episodes, max_steps=eval_steps, env_kwargs=env_kwargs,
                         progress=not args.quiet, return_frames=obs == "pixels")
 
-    logger = make_logger(args.logger, out, name=f"{args.policy}-{env_name.replace('/', '_')}-{obs}")
+    logger = make_logger(args.logger, out, name=f"{args.policy}-{(env_name or 'data').replace('/', '_')}-{obs}")
     run = {"env": env_name, "obs": obs, "data": str(args.data), "policy": args.policy, "preset": args.preset,
            "eval_max_steps": eval_steps, "env_kwargs": env_kwargs}
     trainer = Trainer(policy, dataset, tcfg, out, eval_fn=eval_fn if eval_episodes else None, logger=logger,
@@ -284,6 +317,8 @@ def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt):
         shown = {k: (float(f"{v:.4g}") if isinstance(v, float) else v) for k, v in metrics.items()
                  if isinstance(v, (int, float))}
         print(f"trained {trainer.step} steps -> {ckpt}; {shown}")
+        if env_name is None:
+            print(f"no evaluation: {args.data} names no env; `cdp eval --checkpoint {ckpt}` needs --env NAME")
     return trainer, metrics
 
 
@@ -405,11 +440,20 @@ def _parser():
     e.add_argument("--json")
     e.add_argument("--quiet", action="store_true")
 
-    i = sub.add_parser("import", help="external demonstrations (a Minari dataset) to a dataset folder")
-    i.add_argument("--minari", required=True, metavar="DATASET_ID", help="e.g. D4RL/hammer/expert-v2")
-    i.add_argument("--env", help="the cdp env the demonstrations are for (e.g. adroit/hammer)")
-    i.add_argument("--obs", default="state", choices=_OBS_CHOICES)
-    i.add_argument("--local", action="store_true", help="read the local Minari cache ($MINARI_DATASETS_PATH)")
+    i = sub.add_parser("import", help="external demonstrations (Minari, LeRobot, zarr, HDF5) to a dataset folder")
+    source = i.add_mutually_exclusive_group(required=True)
+    source.add_argument("--minari", metavar="DATASET_ID", help="e.g. D4RL/hammer/expert-v2")
+    source.add_argument("--lerobot", metavar="REPO_ID_OR_DIR", help="a LeRobot hub id (lerobot/pusht) or folder")
+    source.add_argument("--zarr", metavar="PATH", help="a Diffusion Policy replay buffer (pusht_cchi_v7_replay.zarr)")
+    source.add_argument("--hdf5", metavar="PATH", help="a robomimic HDF5 file (low_dim.hdf5, image.hdf5)")
+    i.add_argument("--env", help="the cdp env the demonstrations are for (e.g. adroit/hammer); shapes are checked")
+    i.add_argument("--obs", choices=_OBS_CHOICES, help="the observation type they give (default: pixels where "
+                   "there are images, else state)")
+    i.add_argument("--obs-keys", nargs="+", metavar="KEY", help="import only these observations (our key names)")
+    i.add_argument("--map", nargs="+", metavar="COLUMN=KEY", help="LeRobot: rename a column "
+                   "(observation.environment_state=keypoints)")
+    i.add_argument("--revision", help="LeRobot: the hub revision (a tag, branch or commit)")
+    i.add_argument("--local", action="store_true", help="Minari: read the local cache ($MINARI_DATASETS_PATH)")
     i.add_argument("--out", required=True, type=Path)
 
     q = sub.add_parser("quickstart", help="demos -> train -> eval on MetaWorld reach, in minutes on a CPU")

@@ -1,4 +1,4 @@
-"""External demonstrations into cdp datasets.
+"""External demonstrations into cdp datasets: Minari, LeRobot, Diffusion Policy's zarr, robomimic's HDF5.
 
 ``from_minari("D4RL/hammer/expert-v2", env="adroit/hammer")`` reads a Minari dataset with
 Minari's own reader (downloaded by Minari, or ``local=True`` from the local Minari cache,
@@ -15,13 +15,16 @@ back to TorchRL's class).
 """
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import torch
 from tensordict import TensorDict
 
 from .storage import DatasetError, DemoDataset
 from .windows import bounds_from_ids
 
-__all__ = ["from_minari"]
+__all__ = ["from_minari", "from_lerobot", "from_zarr", "from_hdf5", "check_against_env"]
 
 
 def _tree(observations, steps: int) -> dict:
@@ -91,3 +94,355 @@ def from_minari(dataset_id: str, env: str | None = None, obs: str = "state", loc
             "action_dim": int(frames.get("action").shape[-1]), "max_steps": int(frames.get("step").max()) + 1,
             "expert": f"minari:{dataset_id}", "attempts": int(episode.max()) + 1 if n else 0}
     return DemoDataset(frames, meta)
+
+
+# -- one builder for every format ---------------------------------------------------------------------
+def _as_frames(x) -> torch.Tensor:
+    """An array as a tensor of frames; an image stored [H, W, 3] (or 1) becomes [3, H, W], and one whose
+    values are all integers in 0..255 is stored as uint8 (the values themselves are kept exactly)."""
+    import numpy as np
+
+    t = torch.from_numpy(np.ascontiguousarray(x))
+    if t.dim() == 4 and t.shape[-1] in (1, 3) and t.shape[1] not in (1, 3):   # (N, H, W, C) -> (N, C, H, W)
+        t = t.permute(0, 3, 1, 2).contiguous()
+        if t.is_floating_point() and bool(((t >= 0) & (t <= 255) & (t == t.round())).all()):
+            t = t.to(torch.uint8)
+    if t.dtype == torch.float16:
+        t = t.float()
+    return t
+
+
+def _build(columns: dict, actions: torch.Tensor, lengths: list, success: torch.Tensor | None, where: str,
+           meta: dict) -> DemoDataset:
+    """Frames of contiguous episodes (``lengths`` in order) as a dataset, every value checked finite."""
+    n = int(sum(lengths))
+    episode = torch.repeat_interleave(torch.arange(len(lengths)), torch.tensor(lengths, dtype=torch.long))
+    if actions.shape[0] != n:
+        raise DatasetError(f"{where}: 'action' has {actions.shape[0]} frames, the episodes {n}")
+    for key, value in {"action": actions, **columns}.items():
+        if value.shape[0] != n:
+            raise DatasetError(f"{where}: {key!r} has {value.shape[0]} frames, the episodes {n}")
+        if value.is_floating_point():
+            bad = ~torch.isfinite(value.reshape(n, -1)).all(-1)
+            if bad.any():
+                i = int(bad.nonzero()[0, 0])
+                raise DatasetError(f"{where}: {key!r} holds NaN or inf in episode {int(episode[i])} (frame {i}); "
+                                   "cdp imports finite values only")
+    if not columns:
+        raise DatasetError(f"{where}: no observation to import besides the actions")
+    frames = TensorDict({}, batch_size=[n])
+    for key, value in columns.items():
+        frames.set(key, value)
+    frames.set("action", actions.float() if actions.dtype != torch.float64 else actions)
+    frames.set("episode", episode)
+    starts = torch.cumsum(torch.tensor([0, *lengths[:-1]]), 0)
+    frames.set("step", torch.arange(n) - starts[episode])
+    frames.set("success", (torch.zeros(n, 1, dtype=torch.bool) if success is None
+                           else success.reshape(n, 1).bool()))
+    obs_keys = list(columns)
+    meta = {"obs": "state", **meta, "obs_keys": obs_keys,
+            "obs_shapes": {k: list(frames.get(k).shape[1:]) for k in obs_keys},
+            "action_dim": int(frames.get("action").shape[-1]), "max_steps": int(max(lengths)),
+            "attempts": len(lengths), "episodes_requested": len(lengths)}
+    return DemoDataset(frames, meta)
+
+
+def _pick(available: dict, obs_keys, where: str) -> dict:
+    if obs_keys is None:
+        return available
+    missing = [k for k in obs_keys if k not in available]
+    if missing:
+        raise DatasetError(f"{where}: no observation {missing[0]!r} (it has {sorted(available)})")
+    return {k: available[k] for k in obs_keys}
+
+
+def check_against_env(ds: DemoDataset, env_name: str, obs: str, env_kwargs=None) -> None:
+    """An imported dataset fits ``env_name``'s observations and actions (checked at import time)."""
+    from ..envs import make_env, policy_observation_shapes
+
+    env = make_env(env_name, obs=obs, **(env_kwargs or {}))
+    try:
+        shapes = {k: tuple(s[1:]) for k, s in policy_observation_shapes(env).items()}
+        action_dim = int(env.action_spec.shape[-1])
+    finally:
+        env.close()
+    if ds.action_dim != action_dim:
+        raise DatasetError(f"the dataset's actions have {ds.action_dim} dims; {env_name} acts in {action_dim}")
+    for key in ds.obs_keys:
+        if key not in shapes:
+            raise DatasetError(f"the dataset's observation {key!r} is not one {env_name} ({obs}) gives (it gives "
+                               f"{sorted(map(str, shapes))}; rename with --map)")
+        have = tuple(ds.frames.get(key).shape[1:])
+        if have != shapes[key]:
+            raise DatasetError(f"the dataset's {key!r} frames are {list(have)}; {env_name} ({obs}) gives "
+                               f"{list(shapes[key])}")
+
+
+# -- LeRobot ------------------------------------------------------------------------------------------
+# LeRobot's column names -> ours, as our envs name them ("agent_pos" beside images, "observation" alone).
+LEROBOT_KEYS = {"observation.environment_state": "environment_state", "observation.image": "pixels",
+                "action": "action"}
+_LEROBOT_BOOKKEEPING = {"episode_index", "frame_index", "timestamp", "index", "task_index", "next.reward",
+                        "next.done", "next.success", "task"}
+
+
+def _lerobot_folder(source: str, revision: str | None = None) -> Path:
+    """A local LeRobot folder, or the hub id's snapshot (what TorchRL's LeRobotExperienceReplay reads)."""
+    path = Path(source).expanduser()
+    if path.exists():
+        if not (path / "meta" / "info.json").is_file():
+            raise DatasetError(f"{path}: not a LeRobot dataset (no meta/info.json; a LeRobot folder holds "
+                               "meta/info.json, data/chunk-*/*.parquet and meta/episodes)")
+        return path
+    if "/" not in source or source.count("/") > 1 or source.startswith((".", "/", "~")):
+        raise DatasetError(f"{source}: no such folder, and not a hub id (owner/name)")
+    try:
+        from huggingface_hub import snapshot_download
+
+        return Path(snapshot_download(source, repo_type="dataset", revision=revision))
+    except ImportError:
+        raise DatasetError("downloading a LeRobot dataset needs huggingface_hub: pip install 'cdp[import]'") from None
+    except Exception as err:
+        text = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
+        raise DatasetError(f"LeRobot dataset {source!r} could not be downloaded ({text}); offline? download it "
+                           "once to a folder and pass the folder") from None
+
+
+def _parquet_columns(files: list) -> dict:
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.concat_tables([pq.read_table(f) for f in files])
+    out = {}
+    for name in table.column_names:
+        col = table.column(name).combine_chunks()
+        if pa.types.is_struct(col.type):      # an image feature: {"bytes": png/jpeg, "path": ...}
+            out[name] = ("images", col.field("bytes").to_pylist())
+            continue
+        if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+            continue
+        values = col.to_numpy(zero_copy_only=False)
+        if values.dtype == object:            # list<...> columns: one array per frame
+            values = np.stack([np.asarray(v) for v in values]) if len(values) else np.zeros((0,))
+        out[name] = values
+    return out
+
+
+def _decode_images(blobs: list):
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    return np.stack([np.asarray(Image.open(io.BytesIO(b)).convert("RGB")) for b in blobs])
+
+
+def _decode_video(folder: Path, info: dict, key: str, episodes: list, data: dict, v3: bool):
+    """The frames of video column ``key`` (uint8 [N, H, W, 3]) in the parquet rows' order, by PyAV."""
+    import numpy as np
+
+    try:
+        import av
+    except ImportError:
+        raise DatasetError(f"{folder}: column {key!r} is a video; decoding it needs PyAV: pip install 'cdp[import]' "
+                           "(or --obs-keys without it)") from None
+    fps = float(info["fps"])
+    shape = info["features"][key].get("shape", [])
+    ep_of_row, ts = data["episode_index"].astype(np.int64), data["timestamp"].astype(np.float64)
+    rows = {int(r["episode_index"]): r for r in episodes}
+    out = None
+    by_file: dict = {}
+    for i, (e, t) in enumerate(zip(ep_of_row.tolist(), ts.tolist())):
+        r = rows.get(e)
+        if r is None:
+            raise DatasetError(f"{folder}: episode {e} has frames but no row in the episode metadata")
+        if v3:
+            file = folder / info["video_path"].format(video_key=key, chunk_index=int(r[f"videos/{key}/chunk_index"]),
+                                                      file_index=int(r[f"videos/{key}/file_index"]))
+            t = t + float(r[f"videos/{key}/from_timestamp"])
+        else:
+            chunk = e // int(info.get("chunks_size", 1000))
+            file = folder / info["video_path"].format(episode_chunk=chunk, video_key=key, episode_index=e)
+        by_file.setdefault(file, []).append((i, int(round(t * fps))))
+    for file, wanted in by_file.items():
+        if not file.is_file():
+            raise DatasetError(f"{file}: the video of {key!r} is missing from the dataset")
+        with av.open(str(file)) as container:
+            decoded = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+        for i, k in wanted:
+            if k >= len(decoded):
+                raise DatasetError(f"{file}: frame {k} asked for, the video holds {len(decoded)}")
+            if out is None:
+                out = np.empty((len(ep_of_row), *decoded[k].shape), dtype=np.uint8)
+            out[i] = decoded[k]
+    if out is None:
+        out = np.zeros((0, *shape), dtype=np.uint8)
+    return out
+
+
+def from_lerobot(source: str, env: str | None = None, obs: str | None = None, key_map: dict | None = None,
+                 obs_keys=None, revision: str | None = None) -> DemoDataset:
+    """A LeRobot dataset (format v2.x or v3.x) as a :class:`DemoDataset`.
+
+    ``source`` is a local folder in LeRobot's on-disk layout (``meta/info.json``,
+    ``data/chunk-*/*.parquet``, ``meta/episodes/*.parquet`` in v3 or ``meta/episodes.jsonl`` in
+    v2.x) or a hub id (``"lerobot/pusht"``), downloaded by ``huggingface_hub`` as TorchRL's
+    ``LeRobotExperienceReplay`` does; the ``lerobot`` package is not needed. Columns map to our
+    keys: ``observation.state`` to ``"agent_pos"`` beside other observations (``"observation"``
+    alone), ``observation.image`` / ``observation.images.<camera>`` to ``"pixels"`` (``"pixels_<camera>"``
+    with several cameras, decoded from PNG or, for video columns, by PyAV, to ``uint8 [3, H, W]``),
+    ``observation.environment_state`` to ``"environment_state"``, ``next.success`` to
+    ``"success"``; ``key_map`` renames others (``{"observation.environment_state": "keypoints"}``).
+    """
+    import numpy as np
+
+    folder = _lerobot_folder(source, revision)
+    info = json.loads((folder / "meta" / "info.json").read_text())
+    version = str(info.get("codebase_version", "")).lstrip("v")
+    if not version or int(version.split(".")[0]) not in (2, 3):
+        raise DatasetError(f"{folder / 'meta' / 'info.json'}: LeRobot format {info.get('codebase_version')!r}; "
+                           "cdp reads v2.x and v3.x")
+    v3 = int(version.split(".")[0]) >= 3
+    files = sorted((folder / "data").rglob("*.parquet")) if (folder / "data").is_dir() else []
+    if not files:
+        raise DatasetError(f"{folder}: no data/chunk-*/*.parquet files")
+    data = _parquet_columns(files)
+    for need in ("action", "episode_index"):
+        if need not in data:
+            raise DatasetError(f"{folder}: the data has no {need!r} column (it has {sorted(data)})")
+    order = np.lexsort((data["frame_index"] if "frame_index" in data else np.arange(len(data["episode_index"])),
+                        data["episode_index"]))
+    data = {k: ("images", [v[1][i] for i in order]) if isinstance(v, tuple) else v[order] for k, v in data.items()}
+    features = info.get("features", {})
+    video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
+    episodes = []
+    if video_keys:
+        if v3:
+            import pyarrow.parquet as pq
+
+            for f in sorted((folder / "meta" / "episodes").rglob("*.parquet")):
+                episodes.extend(pq.read_table(f).to_pylist())
+        elif (folder / "meta" / "episodes.jsonl").is_file():
+            episodes = [json.loads(line) for line in (folder / "meta" / "episodes.jsonl").read_text().splitlines()
+                        if line.strip()]
+        if not episodes:
+            raise DatasetError(f"{folder}: video columns {video_keys} but no episode metadata "
+                               f"({'meta/episodes/*.parquet' if v3 else 'meta/episodes.jsonl'})")
+    cameras = [k for k in [*data, *video_keys] if k == "observation.image" or k.startswith("observation.images.")]
+    names = dict(LEROBOT_KEYS)
+    for cam in cameras:
+        names[cam] = "pixels" if len(cameras) == 1 else "pixels_" + cam.rsplit(".", 1)[-1]
+    others = [k for k in [*data, *video_keys] if k.startswith("observation.") and k != "observation.state"]
+    names["observation.state"] = "agent_pos" if others else "observation"
+    names.update(key_map or {})
+    unknown = [k for k in (key_map or {}) if k not in data and k not in video_keys]
+    if unknown:
+        raise DatasetError(f"{folder}: --map names {unknown[0]!r}, not a column (columns: {sorted([*data, *video_keys])})")
+    columns = {}
+    for name in dict.fromkeys([*data, *video_keys]):
+        asked = name in (key_map or {})
+        if name == "action" or not asked and (name in _LEROBOT_BOOKKEEPING or not name.startswith("observation.")):
+            continue
+        if obs_keys is not None and names.get(name, name) not in obs_keys:
+            continue
+        if name in video_keys:
+            value = _decode_video(folder, info, name, episodes, data, v3)
+        elif isinstance(data[name], tuple):
+            value = _decode_images(data[name][1])
+        else:
+            value = data[name]
+        columns[names.get(name, name)] = _as_frames(value)
+    columns = _pick(columns, obs_keys, str(folder))
+    ep = data["episode_index"].astype(np.int64)
+    _, lengths = np.unique(ep, return_counts=True)
+    success = torch.from_numpy(data["next.success"].astype(bool)) if "next.success" in data else None
+    kind = obs or ("pixels" if any(k.startswith("pixels") for k in columns) else "state")
+    return _build(columns, _as_frames(data["action"]).reshape(len(ep), -1), lengths.tolist(), success, str(folder),
+                  {"env": env, "obs": kind, "source": {"lerobot": str(source), "format": f"v{version}"},
+                   "expert": f"lerobot:{source}", "fps": info.get("fps")})
+
+
+# -- Diffusion Policy's zarr --------------------------------------------------------------------------
+def from_zarr(path, env: str | None = None, obs: str = "state", obs_keys=None) -> DemoDataset:
+    """A Diffusion Policy replay buffer (``data/<key>``, ``data/action``, ``meta/episode_ends``; zarr
+    format 2 as their files are, or 3) as a :class:`DemoDataset`. Every array of ``data`` but the
+    action becomes an observation of the same name (or those ``obs_keys`` names)."""
+    import numpy as np
+
+    try:
+        import zarr
+    except ImportError:
+        raise DatasetError("reading zarr stores needs zarr: pip install 'cdp[import]'") from None
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"{path}: no such zarr store")
+    try:
+        root = zarr.open_group(str(path), mode="r")
+    except Exception as err:
+        raise DatasetError(f"{path}: not a zarr store ({str(err).splitlines()[0][:160]})") from None
+    for group, what in (("data", "data/"), ("meta", "meta/episode_ends")):
+        if group not in root:
+            raise DatasetError(f"{path}: no {what} (a Diffusion Policy replay buffer has data/<key>, data/action "
+                               "and meta/episode_ends)")
+    if "episode_ends" not in root["meta"]:
+        raise DatasetError(f"{path}: no meta/episode_ends (a Diffusion Policy replay buffer has data/<key>, "
+                           "data/action and meta/episode_ends)")
+    if "action" not in root["data"]:
+        raise DatasetError(f"{path}: no data/action")
+    ends = np.asarray(root["meta"]["episode_ends"][:]).astype(np.int64)
+    if ends.size == 0 or (np.diff(ends) <= 0).any() or ends[0] <= 0:
+        raise DatasetError(f"{path}: meta/episode_ends must increase from above 0, got {ends[:5].tolist()}...")
+    lengths = np.diff(np.concatenate([[0], ends])).tolist()
+    n = int(ends[-1])
+    arrays = {name: root["data"][name] for name in sorted(root["data"].array_keys())}
+    available = {k: v for k, v in arrays.items() if k != "action"}
+    columns = {k: _as_frames(np.asarray(v[:n])) for k, v in _pick(available, obs_keys, str(path)).items()}
+    return _build(columns, _as_frames(np.asarray(arrays["action"][:n])).reshape(n, -1), lengths, None, str(path),
+                  {"env": env, "obs": obs, "source": {"zarr": str(path)}, "expert": f"zarr:{path.name}"})
+
+
+# -- robomimic's HDF5 ---------------------------------------------------------------------------------
+def from_hdf5(path, env: str | None = None, obs: str = "state", obs_keys=None) -> DemoDataset:
+    """A robomimic HDF5 file (``data/demo_<i>/actions``, ``data/demo_<i>/obs/<key>``) as a
+    :class:`DemoDataset`, demos in robomimic's order (by ``i``); success from the demos' ``dones``
+    where recorded."""
+    import numpy as np
+
+    try:
+        import h5py
+    except ImportError:
+        raise DatasetError("reading HDF5 files needs h5py: pip install 'cdp[import]'") from None
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such HDF5 file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise DatasetError(f"{path}: not an HDF5 file ({err})") from None
+    with f:
+        if "data" not in f:
+            raise DatasetError(f"{path}: no data/ group (robomimic keeps demos in data/demo_<i>)")
+        demos = [k for k in f["data"].keys() if k.startswith("demo_") and k[5:].isdigit()]
+        if not demos:
+            raise DatasetError(f"{path}: data/ holds no demo_<i> groups")
+        demos.sort(key=lambda k: int(k[5:]))
+        parts, actions, lengths, dones = {}, [], [], []
+        for name in demos:
+            demo = f["data"][name]
+            for need in ("actions", "obs"):
+                if need not in demo:
+                    raise DatasetError(f"{path}: data/{name} has no {need!r}")
+            a = np.asarray(demo["actions"])
+            obs_group = {k: demo["obs"][k] for k in demo["obs"].keys()}
+            chosen = _pick(obs_group, obs_keys, f"{path}: data/{name}/obs")
+            if parts and set(chosen) != set(parts):
+                raise DatasetError(f"{path}: data/{name}/obs has {sorted(chosen)}, earlier demos {sorted(parts)}")
+            for k, v in chosen.items():
+                parts.setdefault(k, []).append(np.asarray(v))
+            actions.append(a.reshape(len(a), -1))
+            lengths.append(len(a))
+            dones.append(np.asarray(demo["dones"]).astype(bool) if "dones" in demo else np.zeros(len(a), bool))
+    columns = {k: _as_frames(np.concatenate(v)) for k, v in parts.items()}
+    return _build(columns, torch.from_numpy(np.concatenate(actions)), lengths, torch.from_numpy(np.concatenate(dones)),
+                  str(path), {"env": env, "obs": obs, "source": {"hdf5": str(path)}, "expert": f"hdf5:{path.name}"})

@@ -35,7 +35,7 @@ WINDOW_STACKED = "_cdp_window_stacked"  # [B, K] (all equal): the storage stacks
 # Where frames say which episode they belong to and where in it they sit, first match wins:
 # cdp datasets, TorchRL collectors, LeRobot datasets.
 TRAJ_KEYS = ("episode", ("collector", "traj_ids"), "episode_index")
-STEP_KEYS = ("step", "step_count", "frame_index")
+STEP_KEYS = ("step", "step_count", "frame_index", "frame")  # "frame": TorchRL's LeRobot reader
 
 
 def stored_frames(storage) -> TensorDictBase:

@@ -1,0 +1,264 @@
+"""Demonstrations users already have: LeRobot folders (v3.0 and v2.1, parquet and video columns),
+Diffusion Policy's zarr replay buffers (format 2 and 3) and robomimic HDF5 files, each written here
+with that format's own library, imported value for value and trained with no env."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cdp.cli import main as cli
+from cdp.data import DemoDataset
+
+LENGTHS = (6, 9, 5)
+RNG = np.random.default_rng(0)
+N = sum(LENGTHS)
+STATE = RNG.normal(size=(N, 2)).astype(np.float32)
+ENV_STATE = RNG.normal(size=(N, 16)).astype(np.float32)
+ACTION = RNG.normal(size=(N, 2)).astype(np.float32)
+IMAGE = RNG.integers(0, 255, (N, 8, 8, 3), dtype=np.uint8)   # [H, W, C] as LeRobot / robomimic store them
+EPISODE = np.repeat(np.arange(len(LENGTHS)), LENGTHS)
+FRAME = np.concatenate([np.arange(n) for n in LENGTHS])
+TINY = ["--set", "d_model=32", "n_layers=1", "history=4", "n_valid=2", "n_redundant=0", "chunk=2", "cyclic_period=8",
+        "batch_size=4", "warmup_steps=1", "log_every=1", "checkpoint_every=2"]
+FPS = 10
+
+
+def write_video(path, frames):
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264rgb", rate=FPS)   # lossless, so the test can ask for equal values
+        s.width, s.height, s.pix_fmt, s.options = frames.shape[2], frames.shape[1], "rgb24", {"crf": "0"}
+        for f in frames:
+            for p in s.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+
+
+def frame_table(rows):
+    import pyarrow as pa
+
+    return pa.table({
+        "observation.state": pa.array(list(STATE[rows]), type=pa.list_(pa.float32(), 2)),
+        "observation.environment_state": pa.array(list(ENV_STATE[rows]), type=pa.list_(pa.float32(), 16)),
+        "action": pa.array(list(ACTION[rows]), type=pa.list_(pa.float32(), 2)),
+        "episode_index": pa.array(EPISODE[rows], type=pa.int64()),
+        "frame_index": pa.array(FRAME[rows], type=pa.int64()),
+        "timestamp": pa.array(FRAME[rows] / FPS, type=pa.float32()),
+        "index": pa.array(rows, type=pa.int64()),
+        "task_index": pa.array(np.zeros(len(rows), np.int64)),
+        "next.success": pa.array(FRAME[rows] == np.array(LENGTHS)[EPISODE[rows]] - 1),
+    })
+
+
+def features():
+    return {"observation.state": {"dtype": "float32", "shape": [2]},
+            "observation.environment_state": {"dtype": "float32", "shape": [16]},
+            "observation.image": {"dtype": "video", "shape": [8, 8, 3], "names": ["height", "width", "channel"]},
+            "action": {"dtype": "float32", "shape": [2]}}
+
+
+def lerobot_v3(root):
+    """LeRobot v3.0: two data files, episodes back to back in one video file per chunk."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    info = {"codebase_version": "v3.0", "fps": FPS, "features": features(), "total_episodes": len(LENGTHS),
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    # Rows written out of order across files: the reader orders them by episode and frame.
+    rows = np.arange(N)
+    pq.write_table(frame_table(rows[N // 2:]), root / "data" / "chunk-000" / "file-000.parquet")
+    pq.write_table(frame_table(rows[:N // 2]), root / "data" / "chunk-000" / "file-001.parquet")
+    write_video(root / "videos" / "observation.image" / "chunk-000" / "file-000.mp4", IMAGE)
+    starts = np.concatenate([[0], np.cumsum(LENGTHS)[:-1]])
+    pq.write_table(pa.table({"episode_index": np.arange(len(LENGTHS)), "length": np.array(LENGTHS),
+                             "videos/observation.image/chunk_index": np.zeros(len(LENGTHS), np.int64),
+                             "videos/observation.image/file_index": np.zeros(len(LENGTHS), np.int64),
+                             "videos/observation.image/from_timestamp": starts / FPS}),
+                   root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    pq.write_table(pa.table({"task_index": [0], "task": ["push the T"]}), root / "meta" / "tasks.parquet")
+    return root
+
+
+def lerobot_v21(root):
+    """LeRobot v2.1: one parquet and one video file per episode, meta/episodes.jsonl."""
+    import pyarrow.parquet as pq
+
+    (root / "meta").mkdir(parents=True)
+    info = {"codebase_version": "v2.1", "fps": FPS, "features": features(), "chunks_size": 1000,
+            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+            "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    lines = []
+    for e, n in enumerate(LENGTHS):
+        rows = np.nonzero(EPISODE == e)[0]
+        (root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
+        pq.write_table(frame_table(rows), root / "data" / "chunk-000" / f"episode_{e:06d}.parquet")
+        write_video(root / "videos" / "chunk-000" / "observation.image" / f"episode_{e:06d}.mp4", IMAGE[rows])
+        lines.append(json.dumps({"episode_index": e, "tasks": ["push the T"], "length": n}))
+    (root / "meta" / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def assert_imported(out, keys):
+    ds = DemoDataset.load(out)
+    assert ds.n_episodes == len(LENGTHS) and len(ds) == N
+    assert np.array_equal(ds.frames["action"].numpy(), ACTION)
+    assert np.array_equal(ds.frames["episode"].numpy(), EPISODE)
+    assert np.array_equal(ds.frames["step"].numpy(), FRAME)
+    for key, source in keys.items():
+        value = ds.frames[key].numpy()
+        if source.ndim == 4:   # images come in as [C, H, W] uint8
+            assert ds.frames[key].dtype == torch.uint8
+            value = value.transpose(0, 2, 3, 1)
+        assert value.dtype == source.dtype or source.dtype == np.float32, key
+        assert np.array_equal(value, source), key
+    return ds
+
+
+def train_without_env(data, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert cli(["train", "--data", str(data), "--out", str(run), "--steps", "2", "--quiet", *TINY]) == 0, \
+        capsys.readouterr().err
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert ckpt["step"] == 2 and ckpt["run"]["env"] is None
+    assert "needs --env" in capsys.readouterr().out   # says how to evaluate
+
+
+@pytest.mark.parametrize("layout", ["v3.0", "v2.1"])
+def test_a_lerobot_folder_imports_every_value_and_trains_without_an_env(layout, tmp_path, capsys):
+    src = (lerobot_v3 if layout == "v3.0" else lerobot_v21)(tmp_path / "lerobot")
+    out = tmp_path / "data"
+    assert cli(["import", "--lerobot", str(src), "--out", str(out)]) == 0, capsys.readouterr().err
+    ds = assert_imported(out, {"agent_pos": STATE, "environment_state": ENV_STATE, "pixels": IMAGE})
+    assert ds.meta["source"]["format"] == layout and ds.meta["obs"] == "pixels"
+    ends = np.cumsum(LENGTHS) - 1
+    assert ds.frames["success"].reshape(-1).nonzero().reshape(-1).tolist() == ends.tolist()
+    train_without_env(out, tmp_path, capsys)
+
+
+def test_lerobot_keys_can_be_renamed_and_chosen(tmp_path, capsys):
+    src = lerobot_v3(tmp_path / "lerobot")
+    out = tmp_path / "data"
+    assert cli(["import", "--lerobot", str(src), "--out", str(out), "--map", "observation.environment_state=keypoints",
+                "--obs-keys", "agent_pos", "keypoints"]) == 0, capsys.readouterr().err
+    ds = assert_imported(out, {"agent_pos": STATE, "keypoints": ENV_STATE})
+    assert ds.obs_keys == ["agent_pos", "keypoints"]
+
+
+@pytest.mark.parametrize("fmt", [2, 3])
+def test_a_diffusion_policy_zarr_store_imports_every_value_and_trains(fmt, tmp_path, capsys):
+    import zarr
+
+    path = tmp_path / "pusht_replay.zarr"
+    root = zarr.open_group(str(path), mode="w", zarr_format=fmt)
+    data = root.create_group("data")
+    data.create_array("state", data=np.concatenate([STATE, ENV_STATE[:, :3]], 1))
+    data.create_array("keypoint", data=ENV_STATE.reshape(N, 8, 2))
+    data.create_array("img", data=IMAGE.astype(np.float32))          # Diffusion Policy stores 0..255 floats
+    data.create_array("action", data=ACTION)
+    root.create_group("meta").create_array("episode_ends", data=np.cumsum(LENGTHS).astype(np.int64))
+    out = tmp_path / "data"
+    assert cli(["import", "--zarr", str(path), "--out", str(out), "--obs-keys", "state", "img"]) == 0, \
+        capsys.readouterr().err
+    ds = assert_imported(out, {"state": np.concatenate([STATE, ENV_STATE[:, :3]], 1), "img": IMAGE})
+    assert ds.obs_keys == ["state", "img"]
+    assert cli(["import", "--zarr", str(path), "--out", str(tmp_path / "all")]) == 0
+    assert DemoDataset.load(tmp_path / "all").obs_keys == ["img", "keypoint", "state"]   # by name
+    out2 = tmp_path / "state_only"
+    assert cli(["import", "--zarr", str(path), "--out", str(out2), "--obs-keys", "state"]) == 0
+    train_without_env(out2, tmp_path, capsys)
+
+
+def test_a_robomimic_hdf5_file_imports_every_value_and_trains(tmp_path, capsys):
+    import h5py
+
+    path = tmp_path / "low_dim.hdf5"
+    with h5py.File(path, "w") as f:
+        # Written out of order: robomimic's order is by the demo's number (demo_10 after demo_2).
+        ids = [0, 2, 10]
+        for i in (10, 0, 2):
+            e = ids.index(i)
+            rows = EPISODE == e
+            g = f.create_group(f"data/demo_{i}")
+            g["actions"] = ACTION[rows]
+            g["obs/robot0_eef_pos"] = STATE[rows]
+            g["obs/object"] = ENV_STATE[rows]
+            g["obs/agentview_image"] = IMAGE[rows]
+            g["dones"] = (FRAME[rows] == LENGTHS[e] - 1).astype(np.int64)
+    out = tmp_path / "data"
+    assert cli(["import", "--hdf5", str(path), "--out", str(out)]) == 0, capsys.readouterr().err
+    ds = assert_imported(out, {"robot0_eef_pos": STATE, "object": ENV_STATE, "agentview_image": IMAGE})
+    assert int(ds.frames["success"].sum()) == len(LENGTHS)
+    out2 = tmp_path / "low"
+    assert cli(["import", "--hdf5", str(path), "--out", str(out2), "--obs-keys", "robot0_eef_pos", "object"]) == 0
+    train_without_env(out2, tmp_path, capsys)
+
+
+def test_what_is_not_the_format_is_one_line_naming_what_is_missing(tmp_path, capsys):
+    import h5py
+    import zarr
+
+    (tmp_path / "notlerobot").mkdir()
+    (tmp_path / "notlerobot" / "README").write_text("hi")
+    store = zarr.open_group(str(tmp_path / "noends.zarr"), mode="w", zarr_format=2)
+    store.create_group("data").create_array("action", data=ACTION)
+    store.create_group("meta")
+    with h5py.File(tmp_path / "nodata.hdf5", "w") as f:
+        f["mask/train"] = np.zeros(3)
+    cases = [(["--lerobot", str(tmp_path / "notlerobot")], "no meta/info.json"),
+             (["--zarr", str(tmp_path / "noends.zarr")], "no meta/episode_ends"),
+             (["--hdf5", str(tmp_path / "nodata.hdf5")], "no data/ group")]
+    for args, needle in cases:
+        out = tmp_path / f"out{len(needle)}"
+        assert cli(["import", *args, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("cdp: error:") and needle in err and "\n" not in err, err
+        assert not out.exists()
+
+
+def test_a_non_finite_value_is_refused_naming_key_and_episode(tmp_path, capsys):
+    import h5py
+
+    path = tmp_path / "bad.hdf5"
+    with h5py.File(path, "w") as f:
+        for e, n in enumerate(LENGTHS):
+            rows = EPISODE == e
+            obs = STATE[rows].copy()
+            if e == 1:
+                obs[3, 0] = np.nan
+            f[f"data/demo_{e}/actions"] = ACTION[rows]
+            f[f"data/demo_{e}/obs/eef"] = obs
+    assert cli(["import", "--hdf5", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "'eef' holds NaN or inf in episode 1" in err
+
+
+def test_the_torchrl_lerobot_buffer_trains_through_the_window_sampler(tmp_path):
+    """The API route without import: TorchRL's LeRobotExperienceReplay with a WindowSampler."""
+    from torchrl.data import Composite, Unbounded
+    from torchrl.data.datasets import LeRobotExperienceReplay
+
+    from cdp import CDPConfig, CausalDiffusionPolicy
+    from cdp.data import WindowSampler
+    from cdp.train import TrainConfig, Trainer
+
+    cfg = CDPConfig(d_model=32, n_layers=1, history=4, n_valid=2, n_redundant=0, chunk=2, cyclic_period=8)
+    columns = {"observation.state": torch.from_numpy(STATE), "action": torch.from_numpy(ACTION),
+               "episode_index": torch.from_numpy(EPISODE), "frame_index": torch.from_numpy(FRAME)}
+    rb = LeRobotExperienceReplay.from_columns(columns, sampler=WindowSampler(cfg), batch_size=4)
+    key = ("observation", "state")
+    policy = CausalDiffusionPolicy.from_specs(Composite({key: Unbounded(shape=(2, 2))}), Unbounded(shape=(2,)), cfg,
+                                              obs_keys=[key])
+    sample = rb.sample()
+    assert sample.batch_size[0] == 4 and torch.isfinite(policy.loss(sample)["loss"])
+    trainer = Trainer(policy, rb, TrainConfig(steps=2, batch_size=4, warmup_steps=1), tmp_path / "run", progress=False)
+    trainer.fit()
+    assert trainer.step == 2
