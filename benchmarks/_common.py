@@ -23,10 +23,21 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def cpu_isa() -> str:
+    """The vector and matrix extensions that decide CPU speed: AMX, AVX-512 (with bf16), AVX2."""
+    try:
+        flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
+    except (OSError, StopIteration):
+        return "unknown"
+    have = [name for flag, name in (("amx_tile", "AMX"), ("avx512f", "AVX-512"), ("avx512_bf16", "AVX-512 BF16"),
+                                    ("avx2", "AVX2")) if flag in flags]
+    return " / ".join(have) or "no AVX2"
+
+
 def header(dtype: str = "float32") -> str:
     cmd = " ".join([Path(sys.executable).name, *sys.argv])
     return (f"- command: `{cmd}`\n- torch {torch.__version__}, threads {torch.get_num_threads()}, dtype {dtype}\n"
-            f"- CPU: {cpu_name()} ({os.cpu_count()} logical cores)\n- date: {time.strftime('%Y-%m-%d %H:%M')}\n")
+            f"- CPU: {cpu_name()} ({os.cpu_count()} logical cores; {cpu_isa()})\n- date: {time.strftime('%Y-%m-%d %H:%M')}\n")
 
 
 def time_ms(fn, rounds: int = 3, iters: int = 20, warmup: int = 3, round_budget_s: float = 3.0) -> tuple[float, float, float]:
