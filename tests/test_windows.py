@@ -10,6 +10,7 @@ from torchrl.data import Composite, LazyTensorStorage, TensorDictReplayBuffer, U
 
 from cdp import CDPConfig, CausalDiffusionPolicy
 from cdp.data import DatasetError, DemoDataset, WindowSampler, assemble_windows
+from cdp.data.windows import gather
 
 CFG = CDPConfig(history=4, n_valid=2, n_redundant=1, chunk=2, obs_frames=2, cyclic_period=8)
 LENGTHS = (7, 11, 13)   # each env's episode cap: episodes end at different times and span batches
@@ -93,6 +94,12 @@ def test_a_storage_of_envs_by_time_gives_the_same_windows(batches):
     assert_windows_match(rb, stored, ref, where)
     sample = rb.sample()
     assert sample.batch_size == (16, WindowSampler(CFG, frames_stacked=True).window_length())
+    # The Trainer's gather (column by column, index_select) reads the same frames as the storage's own get.
+    index, _ = rb.sampler.sample(rb.storage, 16)
+    assert isinstance(index, tuple) and index[0].shape == (16, rb.sampler.window_length())
+    fast, slow = gather(rb.storage, index, ["action", "observation"]), rb.storage.get(index)
+    for key in ("action", "observation"):
+        assert torch.equal(fast[key], slow[key]), key
 
 
 @pytest.mark.parametrize("ndim", [1, 2])
@@ -180,3 +187,24 @@ def test_a_dataset_whose_episodes_are_interleaved_is_refused():
     frames["step"] = torch.tensor([0, 2, 1, 0, 1, 2])
     with pytest.raises(DatasetError, match="episode 0: steps .* not consecutive"):
         DemoDataset(frames, {"obs_keys": ["observation"]})
+
+
+def test_several_collectors_writing_one_buffer_give_the_env_by_env_windows(batches):
+    """Two collectors' batches interleaved in one buffer, with distinct trajectory ids (as a
+    MultiSyncCollector's workers have): each frame's window comes from its own collector's episode."""
+    other = [b.clone() for b in batches]
+    for b in other:
+        b["collector", "traj_ids"] += 1000
+        b["observation"] += 50.0
+        b["action"] -= 10.0
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), sampler=WindowSampler(CFG, frames_stacked=True),
+                                batch_size=16)
+    for a, b in zip(batches, other):
+        rb.extend(a.reshape(-1))
+        rb.extend(b.reshape(-1))
+    both = torch.cat([torch.cat(batches, dim=1).reshape(-1), torch.cat(other, dim=1).reshape(-1)])
+    ref, where = reference_of(both)
+    w = assert_windows_match(rb, rb.storage[:len(rb)], ref, where)
+    mask = w["history", "mask"][..., None]
+    from_other = (w["action"][:, :1] < -5).expand_as(w["history", "action"])
+    assert ((w["history", "action"] < -5) == from_other)[mask].all(), "a window's history and targets: one collector"

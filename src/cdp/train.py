@@ -22,7 +22,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from .data import DemoDataset, WindowSampler, fit_normalizer, windows_buffer
-from .data.windows import assemble_windows, stored_frames
+from .data.windows import assemble_windows, gather, stored_frames
 from .policy import CausalDiffusionPolicy, atomic_save, read_checkpoint
 
 __all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT", "RunFolderError", "claim_run_folder", "run_lock"]
@@ -353,11 +353,7 @@ class Trainer:
         """
         storage = self.buffer.storage
         index, info = self.buffer.sampler.sample(storage, self.config.batch_size)
-        inner = getattr(storage, "_storage", None)
-        if isinstance(inner, TensorDictBase):
-            raw = inner.select("action", *self.policy.obs_keys)[index]
-        else:
-            raw = storage.get(index)
+        raw = gather(storage, index, ["action", *self.policy.obs_keys])
         for key, value in info.items():
             raw.set(key, value)
         return assemble_windows(raw, self.policy.config, obs_shapes=self.policy.obs_shapes).to(self.device)

@@ -25,7 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data.replay_buffers.samplers import Sampler
 
 __all__ = ["WindowSampler", "EpisodeIndex", "assemble_windows", "index_episodes", "is_window_sample",
-           "stored_frames", "bounds_from_ids"]
+           "stored_frames", "bounds_from_ids", "gather"]
 
 # Keys the sampler's info puts into a sample (TensorDictReplayBuffer.sample writes info into the data).
 WINDOW_VALID = "_cdp_window_valid"   # [B, K] bool: the slot lies inside its episode
@@ -184,6 +184,29 @@ def index_episodes(storage, traj_key=None, step_key=None, end_key=("next", "done
     place = torch.empty(n, dtype=torch.long)
     place[order] = torch.arange(n)
     return EpisodeIndex(order, place, first, last, pos, shape, source)
+
+
+def gather(storage, index, keys) -> TensorDictBase:
+    """The ``[B, K]`` frames at a window sample's storage ``index`` (a tensor, or a tuple of
+    coordinates for ``ndim > 1``), for ``keys`` only, read column by column with ``index_select``
+    (advanced indexing with a 2-d index is several times slower on uint8 images)."""
+    data = stored_frames(storage)
+    if not isinstance(data, TensorDictBase):
+        return storage.get(index).select(*keys)
+    ndim = max(1, int(getattr(storage, "ndim", 1)))
+    shape = data.batch_size[:ndim]
+    if isinstance(index, tuple):
+        flat = torch.zeros_like(index[0])
+        for coord, size in zip(index, shape):
+            flat = flat * size + coord
+    else:
+        flat = index
+    out = TensorDict({}, batch_size=flat.shape)
+    for key in keys:
+        column = data.get(key)
+        column = column.reshape(shape.numel(), *column.shape[ndim:])
+        out.set(key, column.index_select(0, flat.reshape(-1)).reshape(*flat.shape, *column.shape[1:]))
+    return out
 
 
 def _revision(storage):
