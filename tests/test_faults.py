@@ -166,18 +166,28 @@ def test_a_folder_holds_one_run_and_a_resume_logs_each_step_once(data, tmp_path,
 
 
 def test_a_live_run_locks_its_folder_and_a_dead_one_does_not(data, tmp_path, capsys):
+    from cdp.folders import _start_time
+
     out = tmp_path / "run"
     out.mkdir()
+    host = os.uname().nodename
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
-        (out / LOCK).write_text(f"{live.pid} {os.uname().nodename} 2026-01-01T00:00:00")
-        one_line_error(capsys, _train(data, out, "--steps", "2"), "in use by another run", str(live.pid))
+        lock = {"pid": live.pid, "host": host, "started": _start_time(live.pid), "since": "2026-01-01T00:00:00"}
+        (out / LOCK).write_text(json.dumps(lock))
+        one_line_error(capsys, _train(data, out, "--steps", "2"), "in use by another cdp process", str(live.pid))
+        # The same pid, another start time: the system reused the pid of a dead run, which is not the owner.
+        (out / LOCK).write_text(json.dumps({**lock, "started": "1"}))
+        assert cli(_train(data, out, "--steps", "2")) == 0
     finally:
         live.kill()
         live.wait()
-    # The same lock, its process gone (a killed run): the next run takes the folder over.
-    assert cli(_train(data, out, "--steps", "2")) == 0
     assert (out / "checkpoint.pt").is_file() and not (out / LOCK).exists()
+    # A lock that cannot be read: one line naming the file and how to clear it, never "process 0".
+    for text in ("12 some-host 2026", "", '{"pid": 0}'):
+        (out / LOCK).write_text(text)
+        one_line_error(capsys, _train(data, out, "--steps", "2", "--overwrite"), str(out / LOCK), "delete")
+    (out / LOCK).unlink()
 
 
 # -- one-line errors, checked before the work ---------------------------------------------------------

@@ -410,17 +410,34 @@ def read_checkpoint(path, map_location="cpu") -> dict:
         raise ValueError(f"{path} is not a readable cdp checkpoint ({reason})") from None
 
 
-def atomic_save(obj, path) -> None:
-    """``torch.save`` to a temporary file beside ``path``, then rename it into place."""
+def atomic_save(obj, path, tmp_name: str | None = None) -> None:
+    """``torch.save`` to a temporary file beside ``path``, then rename it into place.
+
+    ``tmp_name`` fixes the temporary file's name (a run folder records it, so a write killed
+    half-way leaves only a file cdp knows). A full disk or any failed write keeps the file
+    that was there and raises ``OSError`` naming ``path``.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    if tmp_name is None:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    else:
+        tmp = str(path.parent / tmp_name)
+        if os.path.islink(tmp):
+            os.unlink(tmp)
+        fd = os.open(tmp, os.O_CREAT | os.O_TRUNC | os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0), 0o644)
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except (OSError, RuntimeError) as err:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        reason = getattr(err, "strerror", None) or str(err).splitlines()[0][:160]
+        kept = "the previous one is kept" if path.exists() else "nothing was written"
+        raise OSError(getattr(err, "errno", None) or 5, f"could not be written ({reason}); {kept}", str(path)) from None
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

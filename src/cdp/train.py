@@ -11,7 +11,6 @@ import copy
 import dataclasses
 import math
 import os
-import shutil
 import tempfile
 import time
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ from torch import nn
 
 from .data import DemoDataset, WindowSampler, fit_normalizer, windows_buffer
 from .data.windows import assemble_windows, gather, stored_frames
+from .folders import RECORD, FolderError, FolderRecord, run_lock
 from .policy import CausalDiffusionPolicy, atomic_save, read_checkpoint
 
 __all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT", "RunFolderError", "claim_run_folder", "run_lock"]
@@ -30,103 +30,22 @@ __all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT", "RunFolderError", "cla
 CHECKPOINT = "checkpoint.pt"
 TRAIN_FORMAT = "cdp.TrainCheckpoint"
 LOCK = ".cdp-run.lock"
+__all__ += ["LOCK"]
 
 
-class RunFolderError(ValueError):
-    """A run folder that cannot be used: not writable, in use, or holding another run's files."""
+RunFolderError = FolderError  # a run folder that cannot be used: not writable, in use, or holding others' files
 
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-class run_lock:
-    """Holds ``out/.cdp-run.lock`` while a run writes to ``out``: one run per folder at a time.
-
-    The lock file names its process and host. A lock whose process is gone (a killed run) is
-    taken over, so a crash never leaves a folder stuck; a live one is an error that names it.
-    Re-entrant within one process (the CLI takes it, then ``Trainer.fit`` again).
-    """
-
-    _held: dict = {}
-
-    def __init__(self, out):
-        self.out = Path(out)
-        self.path = self.out / LOCK
-        self.mine = False
-
-    def __enter__(self):
-        key = str(self.path.resolve())
-        if run_lock._held.get(key):
-            run_lock._held[key] += 1
-            return self
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise RunFolderError(f"{self.out}: cannot write there ({err.strerror or err})") from None
-        host, me = os.uname().nodename, f"{os.getpid()} {os.uname().nodename} {time.strftime('%Y-%m-%dT%H:%M:%S')}"
-        for _ in range(3):
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                try:
-                    pid, owner, *when = self.path.read_text().split()
-                except (OSError, ValueError):
-                    pid, owner, when = "0", host, []
-                if owner == host and not _alive(int(pid)):
-                    self.path.unlink(missing_ok=True)  # a dead run's lock: take the folder over
-                    continue
-                raise RunFolderError(
-                    f"{self.out} is in use by another run (process {pid} on {owner}, since "
-                    f"{' '.join(when) or '?'}); wait for it, or delete {self.path} if that run is gone") from None
-            except OSError as err:
-                raise RunFolderError(f"{self.out}: cannot write there ({err.strerror})") from None
-            with os.fdopen(fd, "w") as f:
-                f.write(me)
-            break
-        run_lock._held[key] = 1
-        self.mine = True
-        return self
-
-    def __exit__(self, *exc):
-        key = str(self.path.resolve())
-        run_lock._held[key] -= 1
-        if run_lock._held[key] == 0:
-            del run_lock._held[key]
-            self.path.unlink(missing_ok=True)
-        return False
-
-
-# What a cdp run writes into its folder; --overwrite removes these and nothing else.
-_RUN_FILES = (CHECKPOINT, "checkpoint.eval.json")
-
-
-def _run_entries(out: Path) -> tuple[list[Path], list[Path]]:
-    """(cdp's own files in ``out``, everything else), ignoring the lock."""
-    ours, other = [], []
-    for p in out.iterdir():
-        if p.name == LOCK:
-            continue
-        is_log = p.is_dir() and any((p / sub).is_dir() for sub in ("scalars", "videos", "texts"))
-        if p.name in _RUN_FILES or is_log or (p.name.startswith(f".{CHECKPOINT}.") and p.name.endswith(".tmp")):
-            ours.append(p)
-        else:
-            other.append(p)
-    return ours, other
+# What a run may create in its folder besides its logs (recorded before it is created).
+_RUN_FILES = (CHECKPOINT, f".{CHECKPOINT}.cdp-tmp", "checkpoint.eval.json", "config.yaml", "command.txt")
 
 
 def claim_run_folder(out, resume: bool = False, overwrite: bool = False) -> Path:
     """Check that ``out`` can take this run, before any expensive work; returns it.
 
     A fresh run needs an empty (or new) folder; ``resume`` needs the checkpoint there;
-    ``overwrite`` deletes a previous run's checkpoint and logs (and only those: a folder with
-    other files is refused). Raises :class:`RunFolderError` with the reason in one line.
+    ``overwrite`` deletes what cdp's record (:class:`~cdp.folders.FolderRecord`) says an earlier
+    run created, and nothing else: a folder with other files is refused. Raises
+    :class:`RunFolderError` with the reason in one line.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -137,33 +56,41 @@ def claim_run_folder(out, resume: bool = False, overwrite: bool = False) -> Path
         probe.close()
     except OSError as err:
         raise RunFolderError(f"--out {out}: cannot write there ({err.strerror or err})") from None
-    ours, other = _run_entries(out)
+    record = FolderRecord(out)
+    recorded = {p.name for p in map(Path, record.paths()) if len(Path(p).parts) == 1}
+    entries = [p for p in out.iterdir() if p.name not in (LOCK, RECORD)]
+    other = [p for p in entries if p.name not in recorded]
+    ours = [p for p in entries if p.name in recorded]
     if resume:
         if not (out / CHECKPOINT).is_file():
             raise RunFolderError(f"--resume: no checkpoint at {out / CHECKPOINT}")
         return out
     if other:
         names = ", ".join(sorted(p.name for p in other)[:3])
-        raise RunFolderError(f"--out {out} holds files that are not a cdp run's ({names}); choose another --out")
+        raise RunFolderError(f"--out {out} holds files cdp did not write ({names}); cdp never deletes or writes over "
+                             "them: choose another --out")
     if ours and not overwrite:
         raise RunFolderError(f"--out {out} holds another run ({', '.join(sorted(p.name for p in ours))}): "
                              "pass --resume to continue it, --overwrite to replace it, or another --out")
-    for p in ours:
-        shutil.rmtree(p) if p.is_dir() else p.unlink()
+    record.remove_all()
     return out
 
 
 def _trim_csv_logs(out: Path, step: int) -> None:
-    """Drop CSV log rows after ``step``: a resumed run logs those steps again, once."""
-    for csv in out.rglob("*.csv"):
-        if "scalars" not in csv.relative_to(out).parts:
+    """Drop CSV log rows after ``step`` in the log folders cdp recorded: a resumed run logs those
+    steps again, once. No other CSV is read or written."""
+    for folder in FolderRecord(out).existing():
+        if not folder.is_dir() or folder.is_symlink():
             continue
-        lines = csv.read_text().splitlines(keepends=True)
-        kept = [line for line in lines if not line.strip() or int(float(line.split(",", 1)[0])) <= step]
-        if len(kept) != len(lines):
-            tmp = csv.with_name(f".{csv.name}.tmp")
-            tmp.write_text("".join(kept))
-            os.replace(tmp, csv)
+        for csv in folder.rglob("*.csv"):
+            if csv.is_symlink() or "scalars" not in csv.relative_to(folder).parts:
+                continue
+            lines = csv.read_text().splitlines(keepends=True)
+            kept = [line for line in lines if not line.strip() or int(float(line.split(",", 1)[0])) <= step]
+            if len(kept) != len(lines):
+                tmp = csv.with_name(f".{csv.name}.tmp")
+                tmp.write_text("".join(kept))
+                os.replace(tmp, csv)
 
 
 @dataclass
@@ -376,7 +303,11 @@ class Trainer:
 
     def save(self, path=None):
         if self.rank == 0:
-            atomic_save(self.state(), path or self.out / CHECKPOINT)
+            if path is None:
+                FolderRecord(self.out).add(CHECKPOINT, f".{CHECKPOINT}.cdp-tmp")
+                atomic_save(self.state(), self.out / CHECKPOINT, tmp_name=f".{CHECKPOINT}.cdp-tmp")
+            else:
+                atomic_save(self.state(), path)
 
     def resume(self, path=None):
         """Continue from a checkpoint: weights, EMA, optimiser, LR schedule, RNG states, step."""
@@ -496,6 +427,8 @@ def make_logger(kind: str, out: Path, name: str = "cdp"):
     if kind == "none":
         return None
     from torchrl.record.loggers import CSVLogger, get_logger
+
+    FolderRecord(out).add(name)  # the logger writes under out/name: recorded as cdp's before it exists
 
     if kind == "csv":
         # Rollout videos are kept as tensors (.pt): get_logger's MP4 would need torchcodec.
