@@ -167,8 +167,10 @@ def cmd_collect(args):
                        end_at_success=args.end_at_success,
                        out=args.out, progress=not args.quiet, **env_kwargs)
     rate = ds.meta["expert_success_rate"]
-    print(f"kept {ds.n_episodes} episodes ({len(ds)} frames); expert success {rate:.0%} over "
-          f"{ds.meta['attempts']} attempts; {dataset_size_bytes(args.out) / 1e6:.1f} MB on disk at {args.out}")
+    distinct = ds.meta.get("distinct_start_states")
+    print(f"kept {ds.n_episodes} episodes ({len(ds)} frames; {distinct} distinct start states); expert success "
+          f"{rate:.0%} over {ds.meta['attempts']} attempts; {dataset_size_bytes(args.out) / 1e6:.1f} MB on disk at "
+          f"{args.out}")
     return ds
 
 

@@ -9,7 +9,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs.transforms import Transform
 
-from .storage import DatasetError, DemoDataset, _check_replaceable, _key_to_json, _read_meta
+from ..folders import run_lock
+from .storage import DatasetError, DemoDataset, _check_replaceable, _key_to_json, _read_meta, clean_partials
 from .windows import WindowSampler, stored_frames
 
 __all__ = ["DropActorState", "state_free_replay_buffer", "collect_demos", "fit_normalizer", "windows_buffer"]
@@ -116,14 +117,46 @@ def collect_demos(env_name: str, obs: str = "state", episodes: int = 10, seed: i
     is seeded past the attempts already made, so no layout repeats. ``out`` must be new, an
     empty folder or such a dataset: any other folder is refused, never written over.
     """
+    if episodes < 1:
+        raise ValueError(f"collect_demos: episodes must be at least 1, got {episodes}")
+    args = dict(env_name=env_name, obs=obs, episodes=episodes, seed=seed, max_steps=max_steps,
+                keep_failures=keep_failures, max_attempts=max_attempts, progress=progress,
+                end_at_success=end_at_success, **env_kwargs)
+    if out is None:
+        return _collect(out=None, **args)
+    out = Path(out)
+    # One collection per dataset at a time; the lock lies beside the folder, which a first save replaces.
+    with run_lock(out, path=out.parent / f".{out.name}.cdp-lock"):
+        clean_partials(out)
+        ds = _collect(out=out, **args)
+    return ds
+
+
+def distinct_start_states(ds: DemoDataset) -> int:
+    """How many episodes begin from distinct observations (every observation key's first frame, bytewise)."""
+    import hashlib
+
+    frames = ds.frames
+    ep = frames.get("episode")
+    first = torch.ones(ep.shape[0], dtype=torch.bool)
+    first[1:] = ep[1:] != ep[:-1]
+    starts = first.nonzero().squeeze(-1)
+    seen = set()
+    for i in starts.tolist():
+        h = hashlib.sha256()
+        for key in ds.obs_keys:
+            h.update(frames.get(key)[i].contiguous().view(-1).view(torch.uint8).numpy().tobytes())
+        seen.add(h.hexdigest())
+    return len(seen)
+
+
+def _collect(env_name, obs, episodes, seed, max_steps, out, keep_failures, max_attempts, progress,
+             end_at_success, **env_kwargs) -> DemoDataset:
     from torchrl.collectors import Collector
     from tqdm.auto import tqdm
 
     from ..envs import make_env, make_expert, policy_observation_shapes
 
-    if episodes < 1:
-        raise ValueError(f"collect_demos: episodes must be at least 1, got {episodes}")
-    out = None if out is None else Path(out)
     have, prior_attempts = 0, 0
     if out is not None and out.exists():
         _check_replaceable(out)  # a file, or a folder of someone else's files: refused
@@ -198,12 +231,15 @@ def collect_demos(env_name: str, obs: str = "state", episodes: int = 10, seed: i
         frames = torch.cat(kept) if len(kept) > 1 else kept[0]
         meta = {**meta_of(frames), "attempts": attempts, "expert_success_rate": rate,
                 "episodes_requested": episodes, "seconds": round(time.time() - t0, 1)}
-        return DemoDataset(frames, meta)
+        ds = DemoDataset(frames, meta)
+        ds.meta["distinct_start_states"] = distinct_start_states(ds)
+        return ds
     from .storage import _write_meta
 
     meta = _read_meta(out)
     meta.update({"episodes_requested": episodes, "seconds": round(meta.get("seconds", 0) + time.time() - t0, 1),
-                 "expert_success_rate": None if keep_failures else meta["episodes"] / max(1, meta["attempts"])})
+                 "expert_success_rate": None if keep_failures else meta["episodes"] / max(1, meta["attempts"]),
+                 "distinct_start_states": distinct_start_states(DemoDataset.load(out, verify=False))})
     _write_meta(out, meta)
     return DemoDataset.load(out)
 

@@ -32,8 +32,14 @@ from tensordict import TensorDict, TensorDictBase
 __all__ = ["DemoDataset", "DatasetError", "FORMAT", "META"]
 
 META = "meta.json"
-FORMAT = "cdp.DemoDataset/2"
+FORMAT = "cdp.DemoDataset/3"        # 3: the manifest's own fields are sealed (see _seal)
+_UNSEALED_FORMAT = "cdp.DemoDataset/2"  # read as it is: written before manifests were sealed
 _OLD_FORMAT = "cdp.DemoDataset/1"
+PARTIAL = ".cdp-partial"  # marks a temporary folder cdp made, so only cdp's are ever cleaned up
+# Manifest fields that decide how the bytes are read or what the data is: sealed against edits.
+_SEALED = ("frames", "episodes", "obs_keys", "obs_shapes", "action_dim", "env", "obs", "env_kwargs", "max_steps",
+           "end_at_success")
+_SEALED_FILE = ("key", "file", "dtype", "frame_shape", "segments")
 _DTYPES = {str(d).removeprefix("torch."): d for d in (torch.float16, torch.bfloat16, torch.float32, torch.float64,
                                                        torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64,
                                                        torch.bool)}
@@ -97,7 +103,38 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _digest(value) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _seal(meta: dict) -> dict:
+    """Per-field checksums of the manifest's own content, so an edited field is named on load."""
+    return {"fields": {k: _digest(meta.get(k)) for k in _SEALED},
+            "files": {f["file"]: {k: _digest(f.get(k)) for k in _SEALED_FILE} for f in meta.get("files", [])}}
+
+
+def _check_seal(meta_file: Path, meta: dict) -> None:
+    seal = meta.get("seal")
+    if not isinstance(seal, dict) or not isinstance(seal.get("fields"), dict) or not isinstance(seal.get("files"), dict):
+        raise DatasetError(f"{meta_file}: its seal (the checksums of the manifest's fields) is missing or damaged")
+    now = _seal(meta)
+    for k in _SEALED:
+        if seal["fields"].get(k) != now["fields"][k]:
+            raise DatasetError(f"{meta_file}: field {k!r} was changed after cdp wrote it (it no longer matches the "
+                               "manifest's seal); restore it, or collect the dataset again")
+    if set(seal["files"]) != set(now["files"]):
+        raise DatasetError(f"{meta_file}: its list of files was changed after cdp wrote it "
+                           f"({sorted(set(seal['files']) ^ set(now['files']))})")
+    for name, fields in now["files"].items():
+        for k, digest in fields.items():
+            if seal["files"][name].get(k) != digest:
+                raise DatasetError(f"{meta_file}: field {k!r} of {name} was changed after cdp wrote it (it no longer "
+                                   "matches the manifest's seal); restore it, or collect the dataset again")
+
+
 def _write_meta(folder: Path, meta: dict) -> None:
+    meta = {**meta, "format": FORMAT}
+    meta["seal"] = _seal(meta)
     fd, tmp = tempfile.mkstemp(prefix=f".{META}.", suffix=".tmp", dir=folder)
     try:
         with os.fdopen(fd, "w") as f:
@@ -171,10 +208,16 @@ class DemoDataset:
         whole); a folder with other files is refused, so no user file is ever deleted.
         """
         path = Path(path)
+        if len(self) == 0:
+            raise DatasetError(f"{path}: a dataset needs at least one frame")
+        if path.is_symlink():
+            raise DatasetError(f"{path} is a symbolic link; cdp writes datasets into plain folders only")
         if path.exists():
             _check_replaceable(path)
         path.parent.mkdir(parents=True, exist_ok=True)
+        clean_partials(path)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+        (tmp / PARTIAL).touch()
         try:
             files = {}
             for key, value in self._columns().items():
@@ -195,10 +238,13 @@ class DemoDataset:
                        "action_dim": self.action_dim}
             meta = {**derived, **self.meta, "format": FORMAT, "frames": len(self), "episodes": self.n_episodes,
                     "files": list(files.values())}
+            meta.pop("seal", None)
             _write_meta(tmp, meta)
+            (tmp / PARTIAL).unlink()
             if path.exists():
-                old = path.with_name(f".{path.name}.old-{os.getpid()}")
+                old = path.with_name(f".{path.name}.old-{os.getpid()}.tmp")
                 os.replace(path, old)
+                (old / PARTIAL).touch()  # a kill from here on leaves a folder the next write knows is cdp's
                 os.replace(tmp, path)
                 shutil.rmtree(old, ignore_errors=True)
             else:
@@ -220,6 +266,8 @@ class DemoDataset:
         """
         path = Path(path)
         meta = _read_meta(path)
+        for f in meta["files"]:
+            _column_file(path, f["file"])  # plain names of regular files inside the folder, before any write
         _cut_uncommitted(path, meta)
         files = {json.dumps(f["key"]): f for f in meta["files"]}
         columns = new._columns()
@@ -238,7 +286,8 @@ class DemoDataset:
                                    f"episodes, {f['dtype']} {f['frame_shape']} in the dataset")
         for key, value in columns.items():
             f = files[json.dumps(_key_to_json(key))]
-            with open(path / f["file"], "ab") as out:
+            fd = os.open(path / f["file"], os.O_WRONLY | os.O_APPEND | getattr(os, "O_NOFOLLOW", 0))
+            with os.fdopen(fd, "ab") as out:
                 length, digest = _write_bytes(out, value)
                 out.flush()
                 os.fsync(out.fileno())
@@ -260,11 +309,7 @@ class DemoDataset:
         n = int(meta["frames"])
         columns = {}
         for f in meta["files"]:
-            file = path / f["file"]
-            if Path(f["file"]).name != f["file"]:
-                raise DatasetError(f"{path / META}: file name {f['file']!r} points outside the dataset")
-            if not file.is_file():
-                raise DatasetError(f"{file}: missing from the dataset")
+            file = _column_file(path, f["file"])
             need = sum(s["bytes"] for s in f["segments"])
             if sum(s["frames"] for s in f["segments"]) != n:
                 raise DatasetError(f"{path / META}: {f['file']} segments do not add up to {n} frames")
@@ -295,6 +340,10 @@ class DemoDataset:
         frames = TensorDict({}, batch_size=[n])
         for key, value in columns.items():
             frames.set(key, value)
+        missing = [k for k in map(_key_from_json, meta["obs_keys"]) if k not in frames.keys(True, True)]
+        if missing:
+            raise DatasetError(f"{path / META}: obs_keys names {missing[0]!r}, which the dataset has no column for "
+                               f"(columns: {sorted(map(str, frames.keys(True, True)))})")
         if "episode" in frames.keys() and "step" in frames.keys():
             check_contiguous(frames.get("episode"), frames.get("step"), str(path))
             found = int(torch.unique(frames.get("episode")).numel())
@@ -341,20 +390,90 @@ def _read_meta(path: Path) -> dict:
     if meta.get("format") == _OLD_FORMAT:
         raise DatasetError(f"{path}: written by an older cdp in TorchRL's replay-buffer format, which loads by "
                            "unpickling; cdp no longer reads it: collect the demonstrations again")
-    if meta.get("format") != FORMAT:
+    if meta.get("format") not in (FORMAT, _UNSEALED_FORMAT):
         raise DatasetError(f"{path}: not a cdp dataset (format {meta.get('format')!r}, expected {FORMAT!r})")
     missing = [k for k in ("frames", "files", "obs_keys", "obs_shapes", "action_dim") if k not in meta]
     if missing:
         raise DatasetError(f"{meta_file}: lacks the field(s) {missing}")
+    _check_types(meta_file, meta)
+    for f in meta["files"]:
+        if Path(f["file"]).name != f["file"] or f["file"] in ("", ".", "..", META):
+            raise DatasetError(f"{meta_file}: file name {f['file']!r} points outside the dataset")
+    if meta["format"] == FORMAT:
+        _check_seal(meta_file, meta)
     return meta
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check_types(meta_file: Path, meta: dict) -> None:
+    """Every field cdp reads has the type it needs: a one-line error naming the field, never a traceback."""
+    def bad(field, want):
+        raise DatasetError(f"{meta_file}: field {field!r} must be {want}, got {meta.get(field)!r}")
+
+    if not _is_int(meta["frames"]) or meta["frames"] < 0:
+        bad("frames", "a count of frames")
+    if meta["frames"] == 0:
+        raise DatasetError(f"{meta_file}: the dataset holds no frames")
+    if meta.get("episodes") is not None and (not _is_int(meta["episodes"]) or meta["episodes"] < 1):
+        bad("episodes", "a count of at least 1")
+    if not _is_int(meta["action_dim"]) or meta["action_dim"] < 1:
+        bad("action_dim", "a positive integer")
+    if not isinstance(meta["obs_keys"], list) or not all(isinstance(k, (str, list)) for k in meta["obs_keys"]):
+        bad("obs_keys", "a list of keys")
+    if not isinstance(meta["obs_shapes"], dict):
+        bad("obs_shapes", "a mapping of key to shape")
+    if not isinstance(meta.get("env_kwargs", {}), dict):
+        bad("env_kwargs", "a mapping of keyword arguments")
+    if meta.get("max_steps") is not None and (not _is_int(meta["max_steps"]) or meta["max_steps"] < 1):
+        bad("max_steps", "a positive integer")
+    for field in ("env", "obs"):
+        if meta.get(field) is not None and not isinstance(meta[field], str):
+            bad(field, "a name")
+    if not isinstance(meta["files"], list) or not meta["files"]:
+        bad("files", "a list of column files")
+    for f in meta["files"]:
+        if not isinstance(f, dict) or not isinstance(f.get("file"), str) or not isinstance(f.get("dtype"), str) \
+                or not isinstance(f.get("frame_shape"), list) or not all(_is_int(d) and d >= 0 for d in f["frame_shape"]) \
+                or not isinstance(f.get("segments"), list) or not isinstance(f.get("key"), (str, list)):
+            raise DatasetError(f"{meta_file}: a file entry is malformed ({str(f)[:120]})")
+        for seg in f["segments"]:
+            if not isinstance(seg, dict) or not _is_int(seg.get("frames")) or not _is_int(seg.get("bytes")) \
+                    or not isinstance(seg.get("sha256"), str):
+                raise DatasetError(f"{meta_file}: a segment of {f['file']} is malformed ({str(seg)[:120]})")
+
+
+def _column_file(path: Path, name) -> Path:
+    """A manifest's column: a plain file name inside the dataset, a regular file, never a link."""
+    if not isinstance(name, str) or Path(name).name != name or name in ("", ".", "..") or name == META:
+        raise DatasetError(f"{path / META}: file name {name!r} points outside the dataset")
+    file = path / name
+    if file.is_symlink():
+        raise DatasetError(f"{file}: a symbolic link; cdp reads and writes a dataset's own files only (copy the "
+                           "data into the folder)")
+    if not file.is_file():
+        raise DatasetError(f"{file}: missing from the dataset")
+    return file
+
+
+def clean_partials(path: Path) -> None:
+    """Remove what a killed write of ``path`` left beside it: cdp's temporary folders (marked), only."""
+    parent = path.parent
+    if not parent.is_dir():
+        return
+    for p in parent.glob(f".{path.name}.*.tmp"):
+        if p.is_dir() and not p.is_symlink() and (p / PARTIAL).is_file():
+            shutil.rmtree(p, ignore_errors=True)
 
 
 def _cut_uncommitted(path: Path, meta: dict) -> None:
     """Cut the tail bytes a killed append left past ``meta.json``'s segments; drop stray temp files."""
     for f in meta["files"]:
-        file = path / f["file"]
+        file = _column_file(path, f["file"])
         need = sum(s["bytes"] for s in f["segments"])
-        if file.is_file() and file.stat().st_size > need:
+        if file.stat().st_size > need:
             os.truncate(file, need)
     for stray in path.glob(f".{META}.*.tmp"):
         stray.unlink(missing_ok=True)
@@ -367,10 +486,15 @@ def _check_replaceable(path: Path) -> None:
     if not entries:
         return
     try:
-        _read_meta(path)
+        meta = _read_meta(path)
     except DatasetError:
         raise DatasetError(f"{path} holds files that are not a cdp dataset ({', '.join(sorted(p.name for p in entries)[:3])}"
                            "); cdp never writes over them") from None
+    own = {META} | {f["file"] for f in meta["files"]}
+    other = [p.name for p in entries if p.name not in own and not (p.name.startswith(f".{META}.") and p.name.endswith(".tmp"))]
+    if other:
+        raise DatasetError(f"{path} holds files besides its dataset ({', '.join(sorted(other)[:3])}); cdp never "
+                           "deletes or writes over them: move them, or choose another folder")
 
 
 def dataset_size_bytes(path) -> int:

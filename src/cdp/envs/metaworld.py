@@ -73,6 +73,14 @@ class MetaWorldObservations(MujocoViews):
         if obs == "point_cloud":
             spaces["point_cloud"] = box(-np.inf, np.inf, (num_points, 3), np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
+        # MT1 draws each reset's task (its goal and object layout) from its 50 with replacement, so 50
+        # demos hold ~32 distinct layouts. Draw them without replacement instead: a permutation of the
+        # tasks, a fresh one when it runs out, seeded by the env's seed.
+        self._tasks = next((e for e in _chain(env) if hasattr(e, "tasks") and hasattr(e, "toggle_sample_tasks_on_reset")),
+                           None)
+        if self._tasks is not None:
+            self._tasks.toggle_sample_tasks_on_reset(False)
+        self._order_rng, self._order, self._task, self._stepped = np.random.default_rng(0), [], None, True
 
     def upright(self, image: np.ndarray) -> np.ndarray:
         """The image as a person would hold the camera.
@@ -99,7 +107,21 @@ class MetaWorldObservations(MujocoViews):
             out["point_cloud"] = self.point_cloud()
         return out
 
+    def step(self, action):
+        self._stepped = True
+        return super().step(action)
+
     def reset(self, **kwargs):
+        if self._tasks is not None:
+            if kwargs.get("seed") is not None:
+                self._order_rng, self._order = np.random.default_rng(kwargs["seed"]), []
+                self._stepped = True
+            if self._stepped or self._task is None:  # a reset right after a reset (a collector's) keeps its layout
+                if not self._order:
+                    self._order = self._order_rng.permutation(len(self._tasks.tasks)).tolist()
+                self._task = self._order.pop(0)
+            self._tasks.unwrapped.set_task(self._tasks.tasks[self._task])
+            self._stepped = False
         state, info = self.env.reset(**kwargs)
         # MT1 sets a new task at every reset, and with it a hidden goal: show it again.
         base = self.env.unwrapped
@@ -107,6 +129,12 @@ class MetaWorldObservations(MujocoViews):
         state = np.array(state, dtype=np.float64)
         state[-3:] = base._get_pos_goal()
         return self._observe(state, {}), info
+
+
+def _chain(env):
+    while env is not None:
+        yield env
+        env = getattr(env, "env", None)
 
 
 def make_metaworld_gym(task: str, obs: str = "state", seed: int = 0, terminate_on_success: bool = False,
