@@ -68,14 +68,29 @@ def _parse_value(text: str, default):
     return text
 
 
-def _overrides(pairs, model: dict, train: dict):
+def _set_pairs(groups) -> list:
+    """``--set`` may be given several times: its groups merge in order; a key given twice is an error."""
+    pairs, seen = [], {}
+    for group in groups or []:
+        for pair in (group if isinstance(group, list) else [group]):
+            if "=" not in pair:
+                raise CLIError(f"--set takes key=value, got {pair!r}")
+            key = pair.split("=", 1)[0]
+            if key in seen:
+                raise CLIError(f"--set {key}: given twice ({seen[key]!r} and {pair!r}); give each key once")
+            seen[key] = pair
+            pairs.append(pair)
+    return pairs
+
+
+def _overrides(pairs, model: dict, train: dict) -> set:
+    """Apply ``key=value`` pairs to the model and train settings; returns the keys given."""
     from .train import TrainConfig
 
     model_fields = {f.name: f.default for f in dataclasses.fields(CDPConfig)}
     train_fields = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
-    for pair in pairs or []:
-        if "=" not in pair:
-            raise CLIError(f"--set takes key=value, got {pair!r}")
+    given = set()
+    for pair in _set_pairs(pairs):
         key, value = pair.split("=", 1)
         try:
             if key in model_fields:
@@ -84,8 +99,62 @@ def _overrides(pairs, model: dict, train: dict):
                 train[key] = _parse_value(value, train_fields[key])
             else:
                 raise CLIError(f"--set {key}: not a field of CDPConfig or TrainConfig")
-        except ValueError as err:
+        except (ValueError, CLIError) as err:
             raise CLIError(f"--set {key}={value}: {err}") from None
+        if key == "device":
+            try:
+                _check_device(value)
+            except CLIError as err:
+                raise CLIError(f"--set {str(err).removeprefix('--')}") from None
+        given.add(key)
+    return given
+
+
+# Settings a resumed run may change (they change how the run is watched or how long it goes on; the
+# LR schedule follows a new `steps`); any other change is refused, never recorded without being used.
+RESUMABLE = ("steps", "log_every", "checkpoint_every", "eval_every", "eval_episodes", "eval_max_steps", "device",
+             "compile")
+
+
+def _resumed_settings(ckpt_path: Path, args, model: dict, train: dict, given: set, env_name, obs):
+    """The settings of a resumed run: the checkpoint's, with the changes asked for that a resume can apply."""
+    from .policy import read_checkpoint
+
+    ckpt = read_checkpoint(ckpt_path)
+    run = ckpt.get("run", {}) if isinstance(ckpt, dict) else {}
+    recorded_train = dict(ckpt.get("train_config") or {})
+    recorded_model = dict((ckpt.get("model") or {}).get("config") or {})
+    if not recorded_train or not recorded_model:
+        raise CLIError(f"{ckpt_path}: records no training settings; it cannot be resumed")
+    if run.get("policy", "cdp") != args.policy:
+        raise CLIError(f"--resume: {ckpt_path} trains --policy {run.get('policy')}, not {args.policy}")
+    for name, now in (("env", env_name), ("obs", obs)):
+        if run.get(name) is not None and now is not None and run.get(name) != now:
+            raise CLIError(f"--resume: {ckpt_path} was trained on {name} {run.get(name)!r}, not {now!r}")
+    changed = []
+    for key in sorted(given):
+        if key in recorded_model and model.get(key) != recorded_model.get(key) and not (
+                key == "history" and args.policy == "dp"):
+            changed.append((key, recorded_model[key], model[key]))
+        if key in recorded_train and _norm(train.get(key)) != _norm(recorded_train.get(key)) and key not in RESUMABLE:
+            changed.append((key, recorded_train[key], train[key]))
+    if changed:
+        key, was, now = changed[0]
+        raise CLIError(f"--resume: {key} was {was!r} in {ckpt_path}, {now!r} asked for; a resumed run keeps it "
+                       f"(only {', '.join(RESUMABLE)} may change): drop the --set, or start a new run")
+    new_train = {**recorded_train, **{k: train[k] for k in given if k in RESUMABLE}}
+    if args.steps is not None:
+        new_train["steps"] = args.steps
+    notes = [f"{k} {recorded_train.get(k)!r} -> {new_train[k]!r}" for k in RESUMABLE
+             if k in new_train and _norm(new_train[k]) != _norm(recorded_train.get(k))]
+    if new_train["steps"] <= int(ckpt.get("step", 0)) and "steps" in given | ({"steps"} if args.steps else set()):
+        raise CLIError(f"--resume: {ckpt_path} is at step {ckpt.get('step')}; steps={new_train['steps']} ends "
+                       "before it")
+    return recorded_model, new_train, run, notes
+
+
+def _norm(value):
+    return list(value) if isinstance(value, tuple) else value
 
 
 def _preset(name: str) -> dict:
@@ -116,6 +185,19 @@ def _check_dataset_out(out: Path) -> None:
         tempfile.NamedTemporaryFile(dir=parent, prefix=".cdp-probe-").close()
     except OSError as err:
         raise CLIError(f"--out {out}: cannot write there ({err.strerror or err})") from None
+
+
+def _check_writable(path: Path, what: str) -> None:
+    """A file about to be written: its folder exists (or can be made) and takes a file (checked first)."""
+    import tempfile
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tempfile.NamedTemporaryFile(dir=path.parent, prefix=".cdp-probe-").close()
+    except OSError as err:
+        raise CLIError(f"{what}: cannot write {path} ({err.strerror or err})") from None
+    if path.is_dir():
+        raise CLIError(f"{what}: {path} is a folder")
 
 
 def _check_device(device: str | None) -> None:
@@ -163,6 +245,17 @@ def cmd_collect(args):
     _check_dataset_out(args.out)
     env_kwargs = {k: v for k, v in (("num_points", args.num_points), ("image_size", args.image_size)) if v}
     max_steps = args.max_steps or default_max_steps(args.env)
+    from .folders import check_fits_memory
+
+    # One episode's frames are held by the collector before they are written (obs_frames stacked, root and next).
+    size = args.image_size or 128
+    frame = {"pixels": 3 * size * size + 3 * size * size * 4, "point_cloud": 4 * 3 * (args.num_points or 512)
+             + 4 * 4 * size * size}.get(args.obs, 4096)
+    try:
+        check_fits_memory(max_steps * frame * 2 * 3, f"collecting {max_steps}-step episodes of {args.obs} "
+                          f"(image size {args.image_size}, {args.num_points} points)")
+    except ValueError as err:
+        raise CLIError(str(err)) from None
     ds = collect_demos(args.env, args.obs, episodes=args.episodes, seed=args.seed, max_steps=max_steps,
                        end_at_success=args.end_at_success,
                        out=args.out, progress=not args.quiet, **env_kwargs)
@@ -256,7 +349,7 @@ def cmd_train(args, extra_eval=None):
         except ValueError as err:
             raise CLIError(str(err)) from None
     model, train = dict(preset["model"]), dict(preset["train"])
-    _overrides(args.set, model, train)
+    given = _overrides(args.set, model, train)
     _at_least("--steps", args.steps, 1)
     _at_least("--eval-episodes", args.eval_episodes, 0)
     if args.steps is not None:
@@ -264,29 +357,55 @@ def cmd_train(args, extra_eval=None):
     if args.device:
         _check_device(args.device)
         train["device"] = args.device
+        given.add("device")
+    notes, resumed_run = [], None
+    ckpt_path = Path(args.out) / CHECKPOINT
+    if args.resume and ckpt_path.is_file():
+        model, train, resumed_run, notes = _resumed_settings(ckpt_path, args, model, train, given, env_name, obs)
+        if not args.other_data and resumed_run.get("data_fingerprint") not in (None, dataset.fingerprint()):
+            raise CLIError(f"--resume: {args.data} is not the dataset {ckpt_path} was trained on ("
+                           f"{resumed_run.get('data', '?')}, by its manifest's checksum); pass --other-data to "
+                           "continue on this one")
     tcfg = TrainConfig(**train)
     config = CDPConfig(**({**model, "history": 0} if args.policy == "dp" else model))
+    _check_train_fits(config, tcfg, dataset)
     _check_logger(args.logger, obs)
     if dataset.meta.get("env") not in (None, env_name):
         raise CLIError(f"dataset {args.data} was made on {dataset.meta['env']}, not {env_name}")
     if dataset.meta.get("obs") not in (None, obs):
         raise CLIError(f"dataset {args.data} holds {dataset.meta['obs']!r} observations, not {obs!r}")
     if env_name is not None:
-        env_action_dim = _env_action_dim(env_name)
+        env_action_dim = _env_action_dim(env_name, obs, dataset.meta.get("env_kwargs") or {})
         if dataset.action_dim != env_action_dim:
             raise CLIError(f"dataset {args.data} has {dataset.action_dim}-d actions; {env_name} acts in {env_action_dim}")
     out = Path(args.out)
     ckpt = out / CHECKPOINT
     if int(os.environ.get("RANK", "0")) != 0:  # under torchrun, rank 0 owns the folder
-        return _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt)
+        return _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt, notes)
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out {out} is a file, not a folder")
     with run_lock(out):
         claim_run_folder(out, resume=args.resume, overwrite=args.overwrite)
-        return _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt)
+        for note in notes:
+            print(f"resume: {note}")
+        return _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt, notes)
 
 
-def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt):
+def _check_train_fits(config, tcfg, dataset) -> None:
+    """Refuse, before anything is built, a training run whose memory estimate the machine cannot hold."""
+    from .folders import check_fits_memory
+    from .train import estimate_train_bytes
+
+    shapes = {k: tuple(dataset.frames.get(k).shape[1:]) for k in dataset.obs_keys}
+    try:
+        check_fits_memory(estimate_train_bytes(config, tcfg.batch_size, shapes, dataset.action_dim),
+                          f"training at batch_size={tcfg.batch_size} (history {config.history}, width {config.d_model}, "
+                          f"{config.n_layers} layers)")
+    except ValueError as err:
+        raise CLIError(str(err)) from None
+
+
+def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt, notes=()):
     from .envs import eval_max_steps
     from .evaluate import evaluate
     from .train import Trainer, make_logger
@@ -309,11 +428,12 @@ def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt):
 
     logger = make_logger(args.logger, out, name=f"{args.policy}-{(env_name or 'data').replace('/', '_')}-{obs}")
     run = {"env": env_name, "obs": obs, "data": str(args.data), "policy": args.policy, "preset": args.preset,
-           "eval_max_steps": eval_steps, "env_kwargs": env_kwargs}
+           "eval_max_steps": eval_steps, "env_kwargs": env_kwargs, "data_fingerprint": dataset.fingerprint()}
     trainer = Trainer(policy, dataset, tcfg, out, eval_fn=eval_fn if eval_episodes else None, logger=logger,
                       run_info=run, progress=not args.quiet)
     if args.resume:
         trainer.resume(ckpt)
+        trainer.log_resume(notes)
     metrics = trainer.fit()
     if trainer.rank == 0:
         shown = {k: (float(f"{v:.4g}") if isinstance(v, float) else v) for k, v in metrics.items()
@@ -324,13 +444,17 @@ def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt):
     return trainer, metrics
 
 
-def _env_action_dim(env_name: str) -> int:
-    # MetaWorld's Sawyer acts in 4 dims; other simulators report theirs through the env.
-    if env_name.startswith("metaworld/"):
-        return 4
+def _env_action_dim(env_name: str, obs: str = "state", env_kwargs: dict | None = None) -> int:
+    """The env's action size; building it once here also checks the dataset's env_kwargs, which the
+    evaluation at the end of training uses (a bad one fails now, not after the training)."""
     from .envs import make_env
 
-    env = make_env(env_name)
+    if not isinstance(env_kwargs or {}, dict):
+        raise CLIError(f"the dataset's env_kwargs {env_kwargs!r} is not a mapping")
+    try:
+        env = make_env(env_name, obs=obs if obs in _OBS_CHOICES else "state", **(env_kwargs or {}))
+    except TypeError as err:
+        raise CLIError(f"{env_name} does not take the dataset's env_kwargs {env_kwargs} ({err})") from None
     try:
         return int(env.action_spec.shape[-1])
     finally:
@@ -347,8 +471,15 @@ def cmd_eval(args):
     bad = [n for n in args.noise if not (n >= 0 and n < float("inf"))]
     if bad:
         raise CLIError(f"--noise takes standard deviations >= 0, got {bad}")
+    out = Path(args.json) if args.json else Path(args.checkpoint).with_suffix(".eval.json")
+    _check_writable(out, "--json" if args.json else f"the results file {out} (beside the checkpoint; --json elsewhere)")
     ckpt = read_checkpoint(args.checkpoint)
     run = ckpt.get("run", {}) if isinstance(ckpt, dict) else {}
+    if not isinstance(run.get("env_kwargs", {}), dict):
+        raise CLIError(f"{args.checkpoint}: its run records env_kwargs {run.get('env_kwargs')!r}, not a mapping")
+    if run.get("eval_max_steps") is not None and not (isinstance(run["eval_max_steps"], int)
+                                                       and run["eval_max_steps"] >= 1):
+        raise CLIError(f"{args.checkpoint}: its run records eval_max_steps {run['eval_max_steps']!r}")
     policy = CausalDiffusionPolicy.load(args.checkpoint)
     env_name = args.env or run.get("env")
     obs = args.obs or run.get("obs", "state")
@@ -364,8 +495,9 @@ def cmd_eval(args):
     for r in results:
         print(f"| {r['env']} | {r['obs']} | {r['noise']} | {r['episodes']} | {r['success_rate']:.0%} | "
               f"{r['mean_return']:.1f} | {r['mean_length']:.1f} |")
-    out = Path(args.json) if args.json else Path(args.checkpoint).with_suffix(".eval.json")
-    out.write_text(json.dumps({"checkpoint": str(args.checkpoint), "results": results}, indent=2))
+    from .folders import write_json_atomic
+
+    write_json_atomic(out, {"checkpoint": str(args.checkpoint), "results": results})
     print(f"wrote {out}")
     return results
 
@@ -385,7 +517,8 @@ def cmd_quickstart(args):
     resume = (run / "checkpoint.pt").exists()
     trainer, metrics = cmd_train(argparse.Namespace(
         preset="quickstart", env=None, obs=None, data=data, out=run, policy=args.policy, set=args.set, steps=args.steps,
-        device=args.device, resume=resume, overwrite=False, logger="csv", eval_episodes=preset["eval"]["episodes"], quiet=args.quiet))
+        device=args.device, resume=resume, overwrite=False, other_data=False, logger="csv",
+        eval_episodes=preset["eval"]["episodes"], quiet=args.quiet))
     rate = metrics.get("eval/success_rate")
     if rate is None:  # the run had finished before: evaluate its checkpoint again
         from .evaluate import evaluate
@@ -421,11 +554,13 @@ def _parser():
     t.add_argument("--out", required=True, type=Path)
     t.add_argument("--preset", help=f"one of: {', '.join(sorted(PRESETS))}")
     t.add_argument("--policy", default="cdp", choices=("cdp", "dp"), help="dp: the Diffusion Policy baseline (history 0)")
-    t.add_argument("--set", nargs="*", metavar="KEY=VALUE", help="override CDPConfig / TrainConfig fields")
+    t.add_argument("--set", nargs="+", action="append", metavar="KEY=VALUE",
+                   help="override CDPConfig / TrainConfig fields (may be given several times; each key once)")
     t.add_argument("--steps", type=int)
     t.add_argument("--device")
     t.add_argument("--resume", action="store_true")
     t.add_argument("--overwrite", action="store_true", help="replace the previous run's checkpoint and logs in --out")
+    t.add_argument("--other-data", action="store_true", help="--resume on a dataset other than the run's")
     t.add_argument("--logger", default="csv", choices=("csv", "tensorboard", "wandb", "none"))
     t.add_argument("--eval-episodes", type=int)
     t.add_argument("--quiet", action="store_true")
@@ -461,7 +596,7 @@ def _parser():
     q = sub.add_parser("quickstart", help="demos -> train -> eval on MetaWorld reach, in minutes on a CPU")
     q.add_argument("--out", default="outputs/quickstart", type=Path)
     q.add_argument("--policy", default="cdp", choices=("cdp", "dp"))
-    q.add_argument("--set", nargs="*", metavar="KEY=VALUE")
+    q.add_argument("--set", nargs="+", action="append", metavar="KEY=VALUE")
     q.add_argument("--steps", type=int)
     q.add_argument("--device")
     q.add_argument("--quiet", action="store_true")
@@ -475,7 +610,7 @@ def main(argv=None) -> int:
     try:
         {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "import": cmd_import,
          "quickstart": cmd_quickstart}[args.command](args)
-    except (CLIError, DatasetError, ValueError, KeyError, RuntimeError, FloatingPointError, OSError) as err:
+    except (CLIError, DatasetError, ValueError, KeyError, RuntimeError, FloatingPointError, OSError, ImportError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         if isinstance(err, KeyError) and isinstance(message, str) and message.isidentifier():
             message = f"missing field {message!r}"  # a bare key name says nothing on its own

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import re
+import warnings
 import tempfile
 from pathlib import Path
 
@@ -11,10 +12,11 @@ from torch import nn
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.data import Composite
+from torchrl.envs.utils import exploration_type
 
 from .config import CDPConfig
 from .data.windows import assemble_windows, is_window_sample
-from .modules.diffusion import DiffusionSampler
+from .modules.diffusion import _DETERMINISTIC, DiffusionSampler
 from .modules.encoders import ENCODERS, check_observation, frame_kind
 from .normalizer import Normalizer
 
@@ -228,6 +230,9 @@ class CausalDiffusionPolicy(TensorDictSequential):
         return self.encoder(self.normalized_observation(tensordict)).get(("cdp", "obs_tokens"))
 
     def forward(self, tensordict: TensorDictBase, **kwargs) -> TensorDictBase:
+        if self.training and self.config.dropout > 0 and exploration_type() in _DETERMINISTIC:
+            warnings.warn("CausalDiffusionPolicy acts in train mode (dropout on) under a deterministic exploration "
+                          "type, so its actions are not deterministic: call policy.eval() first", stacklevel=2)
         work = self.normalized_observation(tensordict)
         for key in self.sampler.in_keys[1:]:
             value = tensordict.get(key, None)
@@ -255,6 +260,12 @@ class CausalDiffusionPolicy(TensorDictSequential):
         if is_window_sample(batch):
             batch = assemble_windows(batch, self.config, obs_shapes=self.obs_shapes)
         cfg = self.config
+        need = [ACTION, "step", *self.obs_keys] + ([("history", ACTION), ("history", "mask")] if cfg.history else [])
+        have = set(batch.keys(True, True))
+        missing = [k for k in need if k not in have]
+        if missing:
+            raise KeyError(f"policy.loss: the batch has no {missing[0]!r} (it has {sorted(map(str, have))}); give it "
+                           "a WindowSampler sample (rb.sample()) or the window layout cdp.data.assemble_windows makes")
         B = batch.batch_size[0]
         targets = batch.get(ACTION)
         if targets.shape[1:] != (cfg.horizon, self.action_dim):
@@ -316,9 +327,18 @@ class CausalDiffusionPolicy(TensorDictSequential):
             recipe = payload["encoder"]
             if recipe is None:
                 raise ValueError(f"{source} was saved with a custom encoder: pass encoder=... to load it")
-            kwargs = dict(recipe["kwargs"])
-            kwargs["shapes"] = {tuple(k) if isinstance(k, list) else k: tuple(s) for k, s in kwargs["shapes"]}
-            encoder = {c.__name__: c for c in ENCODERS.values()}[recipe["class"]](**kwargs)
+            known = {c.__name__: c for c in ENCODERS.values()}
+            if not isinstance(recipe, dict) or recipe.get("class") not in known or not isinstance(recipe.get("kwargs"), dict):
+                name = recipe.get("class") if isinstance(recipe, dict) else recipe
+                raise ValueError(f"{source}: its encoder recipe is malformed (class {name!r}; cdp builds "
+                                 f"{', '.join(sorted(known))} with a dict of keyword arguments)")
+            try:
+                kwargs = dict(recipe["kwargs"])
+                kwargs["shapes"] = {tuple(k) if isinstance(k, list) else k: tuple(s) for k, s in kwargs["shapes"]}
+                encoder = known[recipe["class"]](**kwargs)
+            except (TypeError, ValueError, KeyError) as err:
+                raise ValueError(f"{source}: its {recipe['class']} cannot be built from the recorded keyword "
+                                 f"arguments ({err})") from None
         policy = cls(encoder, payload["action_dim"], saved, shapes)
         state = payload["state_dict"]
         if payload.get("version", 1) == 1 and isinstance(state, dict):

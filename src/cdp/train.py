@@ -25,7 +25,8 @@ from .data.windows import assemble_windows, gather, stored_frames
 from .folders import RECORD, FolderError, FolderRecord, run_lock
 from .policy import CausalDiffusionPolicy, atomic_save, read_checkpoint
 
-__all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT", "RunFolderError", "claim_run_folder", "run_lock"]
+__all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT", "RunFolderError", "claim_run_folder", "run_lock",
+           "estimate_train_bytes"]
 
 CHECKPOINT = "checkpoint.pt"
 TRAIN_FORMAT = "cdp.TrainCheckpoint"
@@ -69,7 +70,8 @@ def claim_run_folder(out, resume: bool = False, overwrite: bool = False) -> Path
         names = ", ".join(sorted(p.name for p in other)[:3])
         raise RunFolderError(f"--out {out} holds files cdp did not write ({names}); cdp never deletes or writes over "
                              "them: choose another --out")
-    if ours and not overwrite:
+    failed = ours and not (out / CHECKPOINT).exists()  # a run that died before its first checkpoint
+    if ours and not overwrite and not failed:
         raise RunFolderError(f"--out {out} holds another run ({', '.join(sorted(p.name for p in ours))}): "
                              "pass --resume to continue it, --overwrite to replace it, or another --out")
     record.remove_all()
@@ -148,6 +150,22 @@ class TrainConfig:
         return d
 
 
+def estimate_train_bytes(config, batch_size: int, obs_shapes: dict, action_dim: int) -> int:
+    """A rough upper estimate of a training step's memory (float32): the gathered window frames, the
+    transformer's activations kept for backward, the attention maps and the weights with their
+    gradients, AdamW moments and EMA. Used to refuse sizes that cannot fit, before any allocation."""
+    cfg = config
+    frames = cfg.obs_frames * (1 + cfg.n_chunks) + cfg.horizon + cfg.history
+    frame_bytes = sum(4 * math.prod(s) for s in obs_shapes.values()) + 4 * action_dim
+    tokens = cfg.history + cfg.horizon
+    memory = (1 + cfg.n_chunks) * cfg.obs_frames * max(1, max((s[0] for s in obs_shapes.values() if len(s) == 2),
+                                                               default=1))
+    per_layer = tokens * cfg.d_model * 24 + cfg.n_heads * tokens * (tokens + memory) * 3
+    width = cfg.d_model
+    params = cfg.n_layers * 16 * width * width + 4 * width * width
+    return int(batch_size * (frames * frame_bytes * 3 + 4 * cfg.n_layers * per_layer) + 5 * 4 * params)
+
+
 class EMA:
     """Diffusion Policy's EMA of the weights: decay ``1 - (1 + step) ** -power``, capped at ``max``."""
 
@@ -204,6 +222,10 @@ class Trainer:
 
     def __init__(self, policy: CausalDiffusionPolicy, dataset: DemoDataset, config: TrainConfig, out, eval_fn=None,
                  logger=None, run_info: dict | None = None, progress: bool = True):
+        from .folders import check_fits_memory
+
+        check_fits_memory(estimate_train_bytes(policy.config, config.batch_size, policy.obs_shapes, policy.action_dim),
+                          f"Trainer: training at batch_size={config.batch_size}")
         self.world, self.rank = _dist()
         self.config = config
         self.out = Path(out)
@@ -413,6 +435,11 @@ class Trainer:
         print(f"rank {self.rank}: weights checksum {checksum[0].item():.10e} {checksum[1].item():.10e}", flush=True)
         if any(not torch.equal(gathered[0], g) for g in gathered[1:]):
             raise RuntimeError("DDP ranks ended with different weights")
+
+    def log_resume(self, notes) -> None:
+        """The settings a resume changed, in the run's log (the logger's hparams, keyed by the step)."""
+        if self.logger is not None and self.rank == 0 and notes:
+            self.logger.log_hparams({f"resume_at_step_{self.step}": "; ".join(notes)})
 
     def _log(self, metrics: dict):
         if self.logger is None or self.rank != 0:

@@ -190,6 +190,14 @@ class DemoDataset:
     def action_dim(self) -> int:
         return int(self.frames["action"].shape[-1])
 
+    def fingerprint(self) -> str:
+        """A checksum of what the dataset holds (its manifest's sealed fields: files, segments' checksums,
+        keys, shapes), recorded by a run so that a resume on other data is refused."""
+        meta = {**self.meta}
+        if "files" not in meta:
+            return _digest({"frames": len(self), "columns": sorted(map(str, self.frames.keys(True, True)))})
+        return _digest(_seal(meta))
+
     def storage(self):
         """The frames as a TorchRL ``TensorStorage`` (no copy), for a replay buffer with
         :class:`~cdp.data.WindowSampler`."""

@@ -192,17 +192,27 @@ def _load_plugins():
     import os
     from importlib.metadata import entry_points
 
+    def fault(where: str, err: BaseException) -> ImportError:
+        text = str(err).splitlines()[0][:200] if str(err) else ""
+        return ImportError(f"{where} ({type(err).__name__}{': ' + text if text else ''})")
+
     for ep in entry_points(group="cdp.envs"):
-        target = ep.load()
-        if callable(target):
-            target()
+        try:
+            target = ep.load()
+            if callable(target):
+                target()
+        except Exception as err:  # a broken plugin is named, never a traceback from inside cdp
+            raise fault(f"the cdp.envs plugin {ep.name!r} ({ep.value}) failed to load", err) from None
     for name in filter(None, (n.strip() for n in os.environ.get("CDP_ENV_PLUGINS", "").split(","))):
         try:
             module = importlib.import_module(name)
-        except ImportError as err:
-            raise ImportError(f"CDP_ENV_PLUGINS: cannot import {name!r} ({err})") from None
+        except Exception as err:  # missing, a syntax error, or raising on import
+            raise fault(f"CDP_ENV_PLUGINS: cannot import {name!r}", err) from None
         if callable(getattr(module, "register", None)):
-            module.register()
+            try:
+                module.register()
+            except Exception as err:
+                raise fault(f"CDP_ENV_PLUGINS: {name}.register() failed", err) from None
 
 
 _register_builtin()

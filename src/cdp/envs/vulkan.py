@@ -31,7 +31,12 @@ class VulkanUnavailable(RuntimeError):
 
 def _candidates():
     if os.environ.get("CDP_VULKAN_DIR"):
-        yield Path(os.environ["CDP_VULKAN_DIR"]) / "icd.json"
+        folder = Path(os.environ["CDP_VULKAN_DIR"])
+        if not folder.is_dir():
+            raise VulkanUnavailable(f"CDP_VULKAN_DIR={folder} is not a folder; {FIX}")
+        if not (folder / "icd.json").is_file():
+            raise VulkanUnavailable(f"CDP_VULKAN_DIR={folder} holds no icd.json; {FIX}")
+        yield folder / "icd.json"
     yield Path(__file__).resolve().parents[3] / ".gl" / "icd.json"
     yield Path.home() / ".cache" / "cdp" / "vulkan" / "icd.json"
 
