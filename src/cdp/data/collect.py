@@ -10,7 +10,7 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs.transforms import Transform
 
 from ..folders import run_lock
-from .storage import DatasetError, DemoDataset, _check_replaceable, _key_to_json, _read_meta, clean_partials
+from .storage import DatasetError, DemoDataset, _check_replaceable, _key_to_json, _column_file, _read_meta, clean_partials
 from .windows import WindowSampler, stored_frames
 
 __all__ = ["DropActorState", "state_free_replay_buffer", "collect_demos", "fit_normalizer", "windows_buffer"]
@@ -168,6 +168,8 @@ def _collect(env_name, obs, episodes, seed, max_steps, out, keep_failures, max_a
                 if json_norm(meta.get(field)) != json_norm(value):
                     raise DatasetError(f"{out} holds demonstrations with {field}={meta.get(field)!r}; this "
                                        f"collection has {field}={value!r}: use another --out")
+            for f in meta["files"]:  # links or paths outside the folder: refused before anything is written
+                _column_file(out, f["file"])
             have, prior_attempts = int(meta["episodes"]), int(meta.get("attempts", 0))
             if have >= episodes:
                 return DemoDataset.load(out)

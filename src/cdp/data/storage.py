@@ -493,11 +493,10 @@ def _check_replaceable(path: Path) -> None:
     entries = [p for p in path.iterdir()]
     if not entries:
         return
-    try:
-        meta = _read_meta(path)
-    except DatasetError:
+    if not (path / META).is_file():
         raise DatasetError(f"{path} holds files that are not a cdp dataset ({', '.join(sorted(p.name for p in entries)[:3])}"
-                           "); cdp never writes over them") from None
+                           "); cdp never writes over them")
+    meta = _read_meta(path)  # a damaged or foreign manifest: its own error says what is wrong
     own = {META} | {f["file"] for f in meta["files"]}
     other = [p.name for p in entries if p.name not in own and not (p.name.startswith(f".{META}.") and p.name.endswith(".tmp"))]
     if other:
