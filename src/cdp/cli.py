@@ -22,50 +22,81 @@ _OBS = ("state", "pixels", "point_cloud")
 _OBS_CHOICES = _OBS + ("keypoints",)  # Push-T's keypoints
 
 
-def _paper_presets() -> dict:
-    """Presets by benchmark suite and observation type (never by task): the env comes from the
-    dataset or ``--env``, so one preset serves every task of its suite."""
-    presets = {}
-    for obs in _OBS:
-        # The paper's simulation table (Adroit, DexArt, MetaWorld) and the official code's model size;
-        # 3000 epochs of 10 demos x 200 steps at batch 64 is about 94k steps.
-        presets[f"sim-{obs}"] = {"obs": obs, "model": {}, "train": {"steps": 94_000}}
-        # RoboFactory (the paper's appendix): images 64 x 64, clouds of 128 points, history noise 1/2,
-        # 300 epochs; also the single-arm ManiSkill stand-ins.
-        presets[f"robofactory-{obs}"] = {"obs": obs, "model": {"history_noise": 0.5}, "train": {"steps": 20_000}}
-    presets["quickstart"] = {
-        "env": "metaworld/reach", "obs": "state",
-        "model": {"history": 8, "n_valid": 8, "n_redundant": 4, "chunk": 4, "d_model": 128, "n_layers": 4,
-                  "n_heads": 4, "cyclic_period": 32, "dropout": 0.0, "history_noise": 1 / 6},
-        "train": {"steps": 3000, "batch_size": 64, "lr": 1e-3, "warmup_steps": 100, "ema_max": 0.999,
-                  "checkpoint_every": 500, "log_every": 50},
-        "collect": {"episodes": 50, "max_steps": 100},
-        "eval": {"episodes": 20, "max_steps": 100},
-    }
-    return presets
+# A run's settings as a file: what presets are (src/cdp/presets/*.yaml), what every run writes to its
+# folder (config.yaml), what `cdp train --config FILE` reads. Parsed and merged by OmegaConf.
+CONFIG_KEYS = ("env", "obs", "policy", "data", "model", "train", "collect", "eval")
 
 
-PRESETS = _paper_presets()
+def read_config(path) -> dict:
+    """A run config file (YAML) as a plain dict, its keys checked (a wrong one is named with the file)."""
+    import yaml
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    from .train import TrainConfig
+
+    path = Path(path)
+    if not path.is_file():
+        raise CLIError(f"--config {path}: no such file")
+    try:
+        conf = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    except (OmegaConfBaseException, ValueError, OSError, yaml.YAMLError) as err:
+        raise CLIError(f"{path}: not a YAML config ({' '.join(str(err).split())[:160]})") from None
+    if conf is None:
+        conf = {}
+    if not isinstance(conf, dict):
+        raise CLIError(f"{path}: a config is a mapping of {', '.join(CONFIG_KEYS)}")
+    unknown = [k for k in conf if k not in CONFIG_KEYS]
+    if unknown:
+        raise CLIError(f"{path}: unknown key {unknown[0]!r} (a config has {', '.join(CONFIG_KEYS)})")
+    for section, cls in (("model", CDPConfig), ("train", TrainConfig)):
+        conf.setdefault(section, {})
+        if not isinstance(conf[section], dict):
+            raise CLIError(f"{path}: {section!r} must be a mapping of {cls.__name__} fields")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        bad = [k for k in conf[section] if k not in fields]
+        if bad:
+            raise CLIError(f"{path}: {section}.{bad[0]} is not a field of {cls.__name__}")
+    return conf
+
+
+def _presets() -> dict:
+    from importlib.resources import files
+
+    folder = files("cdp") / "presets"
+    return {Path(str(p)).stem: read_config(Path(str(p))) for p in folder.iterdir() if str(p).endswith(".yaml")}
+
+
+PRESETS = _presets()
 
 
 class CLIError(Exception):
     pass
 
 
-def _parse_value(text: str, default):
+def _parse_value(key: str, text: str, default):
+    """A ``--set`` value by OmegaConf's grammar (YAML's: true / 1e-3 / [0.9, 0.95]), fitted to the field."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        value = OmegaConf.to_container(OmegaConf.from_dotlist([f"v={text}"]))["v"]
+    except (OmegaConfBaseException, ValueError) as err:
+        raise CLIError(f"cannot be parsed ({str(err).splitlines()[0][:120]})") from None
     if isinstance(default, bool):
-        if text.lower() in ("1", "true", "yes", "on"):
-            return True
-        if text.lower() in ("0", "false", "no", "off"):
-            return False
-        raise CLIError(f"expected a boolean, got {text!r}")
-    if isinstance(default, int):
-        return int(text)
-    if isinstance(default, float):
-        return float(text)
-    if isinstance(default, tuple):
-        return tuple(float(x) for x in text.split(","))
-    return text
+        if not isinstance(value, bool):
+            raise CLIError(f"expected a boolean (true or false), got {text!r}")
+    elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    elif isinstance(default, tuple):
+        if not isinstance(value, list):
+            raise CLIError(f"expected a list such as [0.9, 0.95], got {text!r}")
+        value = tuple(value)
+    elif isinstance(default, str) and not isinstance(value, str):
+        value = text
+    if type(value) is not type(default):
+        raise CLIError(f"expected {type(default).__name__}, got {text!r}")
+    return value
 
 
 def _set_pairs(groups) -> list:
@@ -94,9 +125,9 @@ def _overrides(pairs, model: dict, train: dict) -> set:
         key, value = pair.split("=", 1)
         try:
             if key in model_fields:
-                model[key] = _parse_value(value, model_fields[key])
+                model[key] = _parse_value(key, value, model_fields[key])
             elif key in train_fields:
-                train[key] = _parse_value(value, train_fields[key])
+                train[key] = _parse_value(key, value, train_fields[key])
             else:
                 raise CLIError(f"--set {key}: not a field of CDPConfig or TrainConfig")
         except (ValueError, CLIError) as err:
@@ -161,6 +192,15 @@ def _preset(name: str) -> dict:
     if name not in PRESETS:
         raise CLIError(f"unknown preset {name!r}; presets: {', '.join(sorted(PRESETS))}")
     return json.loads(json.dumps(PRESETS[name]))
+
+
+def _settings(args) -> dict:
+    """The run's starting settings: a shipped preset, or a config file (a run's config.yaml reproduces it)."""
+    if getattr(args, "config", None) is not None and args.preset:
+        raise CLIError("give --preset or --config, not both (a preset is a config file cdp ships)")
+    if getattr(args, "config", None) is not None:
+        return read_config(args.config)
+    return _preset(args.preset) if args.preset else {"model": {}, "train": {}}
 
 
 def _at_least(flag: str, value, low: int) -> None:
@@ -337,7 +377,13 @@ def cmd_train(args, extra_eval=None):
     from .data import DemoDataset
     from .train import CHECKPOINT, TrainConfig, claim_run_folder, run_lock
 
-    preset = _preset(args.preset) if args.preset else {"model": {}, "train": {}}
+    preset = _settings(args)
+    if args.data is None:
+        if not preset.get("data"):
+            raise CLIError("give --data (or a --config that names its data)")
+        args.data = Path(preset["data"])
+    if args.policy is None:
+        args.policy = preset.get("policy", "cdp")
     dataset = DemoDataset.load(args.data)
     env_name = args.env or preset.get("env") or dataset.meta.get("env")
     obs = args.obs or preset.get("obs") or dataset.meta.get("obs", "state")
@@ -431,6 +477,10 @@ def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt, notes=
            "eval_max_steps": eval_steps, "env_kwargs": env_kwargs, "data_fingerprint": dataset.fingerprint()}
     trainer = Trainer(policy, dataset, tcfg, out, eval_fn=eval_fn if eval_episodes else None, logger=logger,
                       run_info=run, progress=not args.quiet)
+    if trainer.rank == 0:
+        _write_run_config(out, {"env": env_name, "obs": obs, "policy": args.policy, "data": str(Path(args.data).resolve()),
+                                "model": config.to_dict(), "train": tcfg.to_dict(),
+                                "eval": {"episodes": eval_episodes, "max_steps": eval_steps}})
     if args.resume:
         trainer.resume(ckpt)
         trainer.log_resume(notes)
@@ -442,6 +492,24 @@ def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt, notes=
         if env_name is None:
             print(f"no evaluation: {args.data} names no env; `cdp eval --checkpoint {ckpt}` needs --env NAME")
     return trainer, metrics
+
+
+def _write_run_config(out: Path, conf: dict) -> None:
+    """``config.yaml`` (every setting resolved: `cdp train --config` on it repeats the run) and
+    ``command.txt`` (the command as given) in the run folder, both recorded as cdp's."""
+    import shlex
+
+    from omegaconf import OmegaConf
+
+    from .folders import FolderRecord
+
+    FolderRecord(out).add("config.yaml", "command.txt")
+    text = ("# Written by cdp train: every setting of this run. `cdp train --config THIS --out NEW` repeats it.\n"
+            + OmegaConf.to_yaml(OmegaConf.create(conf)))
+    for name, body in (("config.yaml", text), ("command.txt", shlex.join(["cdp", *_ARGV]) + "\n")):
+        tmp = out / f".{name}.tmp"
+        tmp.write_text(body)
+        os.replace(tmp, out / name)
 
 
 def _env_action_dim(env_name: str, obs: str = "state", env_kwargs: dict | None = None) -> int:
@@ -516,7 +584,8 @@ def cmd_quickstart(args):
     run = out / "run"
     resume = (run / "checkpoint.pt").exists()
     trainer, metrics = cmd_train(argparse.Namespace(
-        preset="quickstart", env=None, obs=None, data=data, out=run, policy=args.policy, set=args.set, steps=args.steps,
+        preset="quickstart", config=None, env=None, obs=None, data=data, out=run, policy=args.policy, set=args.set,
+        steps=args.steps,
         device=args.device, resume=resume, overwrite=False, other_data=False, logger="csv",
         eval_episodes=preset["eval"]["episodes"], quiet=args.quiet))
     rate = metrics.get("eval/success_rate")
@@ -550,10 +619,11 @@ def _parser():
     t = sub.add_parser("train", help="train a policy on a dataset")
     t.add_argument("--env")
     t.add_argument("--obs", choices=_OBS_CHOICES)
-    t.add_argument("--data", required=True, type=Path)
+    t.add_argument("--data", type=Path, help="the dataset folder (or the `data` of --config)")
+    t.add_argument("--config", type=Path, help="a YAML config (a preset file, or a run's config.yaml to repeat it)")
     t.add_argument("--out", required=True, type=Path)
     t.add_argument("--preset", help=f"one of: {', '.join(sorted(PRESETS))}")
-    t.add_argument("--policy", default="cdp", choices=("cdp", "dp"), help="dp: the Diffusion Policy baseline (history 0)")
+    t.add_argument("--policy", choices=("cdp", "dp"), help="dp: the Diffusion Policy baseline (history 0); default cdp")
     t.add_argument("--set", nargs="+", action="append", metavar="KEY=VALUE",
                    help="override CDPConfig / TrainConfig fields (may be given several times; each key once)")
     t.add_argument("--steps", type=int)
@@ -603,7 +673,12 @@ def _parser():
     return p
 
 
+_ARGV: list = []
+
+
 def main(argv=None) -> int:
+    global _ARGV
+    _ARGV = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
     from .data import DatasetError
 
