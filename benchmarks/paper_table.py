@@ -74,7 +74,7 @@ def run_one(task, obs, policy_kind, ds, args, work: Path, seed: int = 0) -> dict
         return r
 
     trainer = Trainer(policy, ds, tcfg, work / (f"{task}-{obs}-{policy_kind}" + (f"-seed{seed}" if seed else "")),
-                      progress=False)
+                      progress=False, overwrite=True)  # an unrecorded (killed) run is trained again
     t0 = time.time()
     for k in range(1, args.evals + 1):
         trainer.fit(steps=args.steps * k // args.evals - trainer.step)

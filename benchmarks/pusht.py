@@ -59,7 +59,7 @@ def run_one(kind: str, seed: int, ds: DemoDataset, args, work: Path) -> dict:
     tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
                        ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
     t0 = time.time()
-    trainer = Trainer(policy, ds, tcfg, work / f"{kind}-{seed}", progress=False)
+    trainer = Trainer(policy, ds, tcfg, work / f"{kind}-{seed}", progress=False, overwrite=True)
     trainer.fit()
     train_s = time.time() - t0
     r = evaluate(trainer.ema.model, ENV, OBS, episodes=args.eval_episodes, max_steps=MAX_STEPS,

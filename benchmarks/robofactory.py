@@ -179,7 +179,7 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
     changed = "".join(f"-{c}" for c in _changes(changes or {}))
     run_dir = args.work / "runs" / (f"{study}-{task}-{obs}{points if obs == 'point_cloud' else ''}-{kind}-{seed}"
                                     f"-T{episode_cap(task, args)}{changed}")
-    trainer = Trainer(policy, ds, tcfg, run_dir, progress=False)
+    trainer = Trainer(policy, ds, tcfg, run_dir, progress=False, overwrite=True)
     evals, train_s = [], 0.0
     for k in range(1, args.evals + 1):
         t0 = time.time()

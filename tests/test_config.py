@@ -56,3 +56,55 @@ def test_a_bad_config_file_is_one_line_naming_the_key(data, tmp_path, capsys, te
     assert cli(["train", "--config", str(bad), "--data", str(data), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(bad) in err[0] and needle in err[0], err
+
+
+def test_the_api_trainer_keeps_the_cli_promises(reach_data, tmp_path):
+    from cdp import CDPConfig
+    from cdp.cli import _build_policy
+    from cdp.data import DemoDataset
+    from cdp.train import RunFolderError, TrainConfig, Trainer
+
+    ds = DemoDataset.load(reach_data)
+    cfg = CDPConfig(history=8, n_valid=4, n_redundant=0, chunk=4, d_model=32, n_layers=1, cyclic_period=16)
+    tcfg = TrainConfig(steps=2, batch_size=4, warmup_steps=1, log_every=1)
+
+    def trainer(out, **kw):
+        return Trainer(_build_policy(ds, cfg.to_dict(), "cdp"), ds, tcfg, out, progress=False, **kw)
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    with pytest.raises(RunFolderError, match="notes.txt"):
+        trainer(mine).fit()
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"] and (mine / "notes.txt").read_text() == "keep"
+    run = tmp_path / "run"
+    trainer(run).fit()
+    logs = list(run.rglob("*.csv"))
+    assert any(p.name == "loss.csv" and p.parent.name == "train" for p in logs), logs   # CSV logs by default
+    before = (run / "checkpoint.pt").read_bytes()
+    with pytest.raises(RunFolderError, match="holds another run"):
+        trainer(run).fit()
+    assert (run / "checkpoint.pt").read_bytes() == before
+    trainer(run, overwrite=True).fit()
+    resumed = trainer(run).resume()
+    assert resumed.step == 2
+
+
+def test_a_sampler_is_passed_in_and_a_wrong_out_key_is_named():
+    from tensordict.nn import TensorDictModule
+    from torch import nn
+    from torchrl.data import Composite, Unbounded
+
+    from cdp import CDPConfig, CausalDiffusionPolicy
+    from cdp.modules import DiffusionSampler
+
+    cfg = CDPConfig(history=4, n_valid=2, n_redundant=0, chunk=2, d_model=16, n_layers=1, n_heads=2, cyclic_period=8)
+    spec, act = Composite(observation=Unbounded(shape=(2, 3))), Unbounded(shape=(2,))
+    sampler = DiffusionSampler(2, cfg)
+    policy = CausalDiffusionPolicy.from_specs(spec, act, cfg, sampler=sampler)
+    assert policy.sampler is sampler
+    wrong = TensorDictModule(nn.Linear(3, 16), in_keys=["observation"], out_keys=["tokens"])
+    with pytest.raises(ValueError, match=r"writes \['tokens'\], but the sampler reads \('cdp', 'obs_tokens'\)"):
+        CausalDiffusionPolicy.from_specs(spec, act, cfg, encoder=wrong)
+    with pytest.raises(ValueError, match="3-d actions"):
+        CausalDiffusionPolicy.from_specs(spec, act, cfg, sampler=DiffusionSampler(3, cfg))

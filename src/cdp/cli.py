@@ -476,7 +476,7 @@ def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt, notes=
     run = {"env": env_name, "obs": obs, "data": str(args.data), "policy": args.policy, "preset": args.preset,
            "eval_max_steps": eval_steps, "env_kwargs": env_kwargs, "data_fingerprint": dataset.fingerprint()}
     trainer = Trainer(policy, dataset, tcfg, out, eval_fn=eval_fn if eval_episodes else None, logger=logger,
-                      run_info=run, progress=not args.quiet)
+                      run_info=run, progress=not args.quiet, claim_folder=False)  # claimed above
     if trainer.rank == 0:
         _write_run_config(out, {"env": env_name, "obs": obs, "policy": args.policy, "data": str(Path(args.data).resolve()),
                                 "model": config.to_dict(), "train": tcfg.to_dict(),

@@ -107,13 +107,23 @@ class CausalDiffusionPolicy(TensorDictSequential):
         torch.Size([3, 8, 4])
     """
 
-    def __init__(self, encoder, action_dim: int, config: CDPConfig, obs_shapes: dict):
+    def __init__(self, encoder, action_dim: int, config: CDPConfig, obs_shapes: dict, sampler=None):
         if not isinstance(config, CDPConfig):
             raise TypeError(f"config must be a CDPConfig, got {type(config).__name__}")
         missing = [k for k in encoder.in_keys if k not in obs_shapes]
         if missing:
             raise ValueError(f"obs_shapes has no frame shape for the encoder's keys {missing}")
-        sampler = DiffusionSampler(action_dim, config)
+        sampler = DiffusionSampler(action_dim, config) if sampler is None else sampler
+        if not isinstance(sampler, DiffusionSampler):
+            raise TypeError(f"sampler must be a DiffusionSampler, got {type(sampler).__name__}")
+        if sampler.config != config or sampler.action_dim != action_dim:
+            raise ValueError(f"the sampler was built for {sampler.action_dim}-d actions and another config than the "
+                             "policy's; build it with the same action_dim and config")
+        # The keys that join the parts: the encoder must write what the sampler reads first.
+        tokens = sampler.in_keys[0]
+        if tokens not in encoder.out_keys:
+            raise ValueError(f"the encoder writes {encoder.out_keys}, but the sampler reads {tokens!r}: give the "
+                             f"encoder out_keys=[{tokens!r}]")
         super().__init__(encoder, sampler)
         self.config = config
         self.action_dim = action_dim
@@ -172,13 +182,14 @@ class CausalDiffusionPolicy(TensorDictSequential):
     # -- construction --------------------------------------------------------
     @classmethod
     def from_specs(cls, observation_spec: Composite, action_spec, config: CDPConfig | None = None,
-                   encoder=None, obs_keys=None, seed: int | None = None) -> "CausalDiffusionPolicy":
+                   encoder=None, obs_keys=None, seed: int | None = None, sampler=None) -> "CausalDiffusionPolicy":
         """Build a policy for an env's specs, picking the encoder by the observation shapes.
 
         A point cloud anywhere gives a :class:`PointCloudEncoder`, else an
         image gives an :class:`ImageEncoder`, else a :class:`StateEncoder`;
         all the keys go to that one encoder, the richest key first. Pass
-        ``encoder`` to use your own. The action normaliser starts from the
+        ``encoder`` to use your own, ``sampler`` (a :class:`DiffusionSampler`, e.g. around a
+        transformer with parts of your own) likewise. The action normaliser starts from the
         action spec's bounds when they are finite (identity otherwise), so a
         fresh policy can act. ``seed`` fixes the initial weights (without
         touching the global RNG); ``cdp train`` passes its ``seed``.
@@ -186,7 +197,7 @@ class CausalDiffusionPolicy(TensorDictSequential):
         if seed is not None:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)
-                return cls.from_specs(observation_spec, action_spec, config, encoder, obs_keys)
+                return cls.from_specs(observation_spec, action_spec, config, encoder, obs_keys, sampler=sampler)
         config = config or CDPConfig()
         if isinstance(action_spec, Composite):
             action_spec = action_spec[ACTION]
@@ -200,7 +211,7 @@ class CausalDiffusionPolicy(TensorDictSequential):
             kinds = {k: frame_kind(s) for k, s in shapes.items()}
             order = sorted(shapes, key=lambda k: rank[kinds[k]])
             encoder = ENCODERS[kinds[order[0]]]({k: shapes[k] for k in order}, config.d_model, config.obs_frames)
-        policy = cls(encoder, action_dim, config, shapes)
+        policy = cls(encoder, action_dim, config, shapes, sampler=sampler)
         low = getattr(getattr(action_spec, "space", None), "low", None)
         high = getattr(getattr(action_spec, "space", None), "high", None)
         if low is not None and high is not None:

@@ -216,12 +216,18 @@ class Trainer:
         out: the run folder (``checkpoint.pt``, logs).
         eval_fn: ``eval_fn(policy) -> dict`` of metrics, run every
             ``eval_every`` steps and at the end, on the EMA weights.
-        logger: a TorchRL logger (CSV by default, in ``out``).
+        logger: a TorchRL logger, or ``"csv"`` (the default: a ``CSVLogger`` in ``out``),
+            ``"tensorboard"``, ``"wandb"``, or ``None`` for no logs.
         run_info: JSON-able facts kept in the checkpoint (env, obs, dataset).
+        overwrite: let :meth:`fit` replace an earlier run in ``out`` (its checkpoint and logs);
+            without it, and without :meth:`resume`, a folder holding a run is refused, as is one
+            holding files cdp did not write (the CLI's rules, :func:`claim_run_folder`).
+        claim_folder: check ``out`` as above when :meth:`fit` starts (the CLI has checked it already).
     """
 
     def __init__(self, policy: CausalDiffusionPolicy, dataset: DemoDataset, config: TrainConfig, out, eval_fn=None,
-                 logger=None, run_info: dict | None = None, progress: bool = True):
+                 logger="csv", run_info: dict | None = None, progress: bool = True, overwrite: bool = False,
+                 claim_folder: bool = True):
         from .folders import check_fits_memory
 
         check_fits_memory(estimate_train_bytes(policy.config, config.batch_size, policy.obs_shapes, policy.action_dim),
@@ -269,6 +275,9 @@ class Trainer:
         if config.compile:
             self.loss_module = torch.compile(self.loss_module)
         self.logger = logger
+        self.overwrite = overwrite
+        self._claimed = not claim_folder
+        self._resumed = False
         self.history: list[float] = []
 
     def _windows(self, data):
@@ -350,6 +359,7 @@ class Trainer:
         self.noise_gen.set_state(ckpt["rng"]["noise"].to(self.noise_gen.device) if self.device.type == "cuda"
                                  else ckpt["rng"]["noise"].cpu())
         self.step = ckpt["step"]
+        self._resumed = True
         if self.rank == 0:
             _trim_csv_logs(self.out, self.step)
         return self
@@ -384,14 +394,26 @@ class Trainer:
         Holds the run folder's lock (:class:`run_lock`) while it trains.
         """
         cfg = self.config
+        if self.rank != 0:
+            self._start()
+            return self._fit(self._end(steps))
+        with run_lock(self.out):
+            if not self._claimed:
+                claim_run_folder(self.out, resume=self._resumed, overwrite=self.overwrite)
+                self._claimed = True
+            self._start()
+            return self._fit(self._end(steps))
+
+    def _end(self, steps):
+        return self.config.steps if steps is None else min(self.config.steps, self.step + steps)
+
+    def _start(self):
+        cfg = self.config
+        if isinstance(self.logger, str):
+            self.logger = make_logger(self.logger, self.out) if self.rank == 0 else None
         if self.ema is None:
             fit_normalizer(self.policy, self.dataset)
             self.ema = EMA(self.policy, cfg.ema_power, cfg.ema_max)
-        end = cfg.steps if steps is None else min(cfg.steps, self.step + steps)
-        if self.rank != 0:
-            return self._fit(end)
-        with run_lock(self.out):
-            return self._fit(end)
 
     def _fit(self, end: int) -> dict:
         from tqdm.auto import tqdm
