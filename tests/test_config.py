@@ -108,3 +108,11 @@ def test_a_sampler_is_passed_in_and_a_wrong_out_key_is_named():
         CausalDiffusionPolicy.from_specs(spec, act, cfg, encoder=wrong)
     with pytest.raises(ValueError, match="3-d actions"):
         CausalDiffusionPolicy.from_specs(spec, act, cfg, sampler=DiffusionSampler(3, cfg))
+
+
+def test_python_m_cdp_train_takes_the_train_arguments():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "cdp.train", "--help"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "usage: cdp train" in r.stdout and "--config" in r.stdout

@@ -172,3 +172,22 @@ def test_every_reliable_metaworld_task_is_registered_and_steps():
         td = env.rollout(2, make_expert(f"metaworld/{task}"))
         assert td["observation"].shape == (2, 2, 39) and td["action"].shape == (2, 4), task
         env.close()
+
+
+def test_farthest_point_sampling_by_fpsample_gives_the_points_of_the_plain_loop():
+    from cdp.envs.mujoco_views import farthest_point_sample
+
+    def loop(points, n):  # the algorithm it replaces: start at the first point, take the farthest each time
+        chosen, dist, idx = [], torch.full((points.shape[0],), float("inf")), 0
+        for _ in range(n):
+            chosen.append(idx)
+            dist = torch.minimum(dist, (points - points[idx]).pow(2).sum(-1))
+            idx = int(dist.argmax())
+        return points[torch.tensor(chosen)]
+
+    g = torch.Generator().manual_seed(0)
+    for N, n in ((5000, 512), (700, 128), (129, 128)):
+        pts = torch.rand(N, 3, generator=g) * torch.tensor([1.1, 0.8, 0.6])
+        assert torch.equal(farthest_point_sample(pts, n), loop(pts, n)), (N, n)
+    few = torch.rand(5, 3, generator=g)
+    assert torch.equal(farthest_point_sample(few, 8), few[torch.arange(8) % 5])   # padded by repeating

@@ -242,9 +242,16 @@ def test_the_frame_stacking_advice_is_a_call_that_works(small_config):
     env = GymEnv("Pendulum-v1")
     with pytest.raises(ValueError, match="FrameStack") as err:
         CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, small_config)
-    call = str(err.value).split("Stack frames with ")[1].split(" (or")[0]
+    call = str(err.value).split("frames with ")[1].split(" (or")[0]
     fixed = eval(call, {"TransformedEnv": TransformedEnv, "env": env, "cdp": cdp})  # the advice, run as written
     policy = CausalDiffusionPolicy.from_specs(fixed.observation_spec, fixed.action_spec, small_config)
+    assert policy.obs_shapes == {"observation": (3,)}
+    # An env stacking 3 frames for a policy of 2: the advice is the config that reads them, which works.
+    three = TransformedEnv(env, cdp.envs.FrameStack({"observation": (3,)}, 3))
+    with pytest.raises(ValueError, match=r"CDPConfig\(obs_frames=3\)") as err:
+        CausalDiffusionPolicy.from_specs(three.observation_spec, three.action_spec, small_config)
+    policy = CausalDiffusionPolicy.from_specs(three.observation_spec, three.action_spec,
+                                              small_config.replace(obs_frames=3))
     assert policy.obs_shapes == {"observation": (3,)}
 
 

@@ -65,12 +65,16 @@ def observation_shapes(observation_spec: Composite, obs_frames: int, keys=None) 
                            f"(it has {list(observation_spec.keys(True, True))})")
         shape = tuple(observation_spec[key].shape[batch:])
         if len(shape) < 2 or shape[0] != obs_frames:
-            raise ValueError(
-                f"observation {key!r} has shape {list(shape)}: the policy needs a leading frame dim of "
-                f"obs_frames={obs_frames}, e.g. [{obs_frames}, ...]. Stack frames with "
-                f"TransformedEnv(env, cdp.envs.FrameStack({{{key!r}: {tuple(shape)}}}, {obs_frames})) "
-                f"(or cdp.envs.make_env, which does it)."
-            )
+            stack = (f"TransformedEnv(env, cdp.envs.FrameStack({{{key!r}: {tuple(shape)}}}, {obs_frames})) "
+                     "(or cdp.envs.make_env, which does it)")
+            if len(shape) >= 2:  # perhaps frames stacked already, by another count
+                advice = (f"if its leading dim holds {shape[0]} stacked frames of {list(shape[1:])}, build the policy "
+                          f"with CDPConfig(obs_frames={shape[0]}); if {list(shape)} is one frame, stack "
+                          f"{obs_frames} of them with {stack}")
+            else:
+                advice = f"stack {obs_frames} frames with {stack}"
+            raise ValueError(f"observation {key!r} has shape {list(shape)}: the policy needs a leading frame dim of "
+                             f"obs_frames={obs_frames}, e.g. [{obs_frames}, ...]; {advice}.")
         frame_kind(shape[1:])
         shapes[key] = shape[1:]
     return shapes

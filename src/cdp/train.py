@@ -483,3 +483,11 @@ def make_logger(kind: str, out: Path, name: str = "cdp"):
         # Rollout videos are kept as tensors (.pt): get_logger's MP4 would need torchcodec.
         return CSVLogger(exp_name=name, log_dir=str(out), video_format="pt")
     return get_logger(kind, logger_name=str(out), experiment_name=name)
+
+
+if __name__ == "__main__":  # `torchrun --nproc_per_node N -m cdp.train ...` takes `cdp train`'s arguments
+    import sys
+
+    from .cli import main
+
+    raise SystemExit(main(["train", *sys.argv[1:]]))

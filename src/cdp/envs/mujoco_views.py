@@ -38,14 +38,10 @@ def farthest_point_sample(points: torch.Tensor, n: int) -> torch.Tensor:
         return points.new_zeros(n, points.shape[1])
     if N <= n:
         return points[torch.arange(n) % N]
-    chosen = torch.empty(n, dtype=torch.long)
-    dist = torch.full((N,), float("inf"))
-    idx = 0
-    for i in range(n):
-        chosen[i] = idx
-        dist = torch.minimum(dist, (points - points[idx]).pow(2).sum(-1))
-        idx = int(dist.argmax())
-    return points[chosen]
+    import fpsample  # a maintained C++ FPS: the same points as the plain loop, ~6x faster on a CPU
+
+    chosen = fpsample.fps_sampling(points.detach().cpu().float().contiguous().numpy(), n, start_idx=0)
+    return points[torch.from_numpy(chosen.astype(np.int64)).to(points.device)]
 
 
 class MujocoViews(gym.Wrapper):
