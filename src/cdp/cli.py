@@ -530,10 +530,11 @@ def _env_action_dim(env_name: str, obs: str = "state", env_kwargs: dict | None =
 
 
 def cmd_eval(args):
-    from .evaluate import evaluate
+    from .evaluate import evaluate, write_mp4
     from .policy import CausalDiffusionPolicy, read_checkpoint
 
     _at_least("--episodes", args.episodes, 1)
+    _at_least("--video", args.video, 0)
     _at_least("--num-envs", args.num_envs, 1)
     _at_least("--max-steps", args.max_steps, 1)
     bad = [n for n in args.noise if not (n >= 0 and n < float("inf"))]
@@ -553,11 +554,33 @@ def cmd_eval(args):
     obs = args.obs or run.get("obs", "state")
     if env_name is None:
         raise CLIError(f"{args.checkpoint} does not say its env: pass --env")
+    videos_dir = None
+    if args.video:
+        import importlib.util
+
+        if importlib.util.find_spec("av") is None:
+            raise CLIError("--video writes MP4s with PyAV: pip install 'cdp[video]'")
+        videos_dir = Path(args.video_dir) if args.video_dir else Path(args.checkpoint).with_suffix(".videos")
+        _check_writable(videos_dir / "probe", "--video-dir")
+    _check_logger(args.logger, "pixels" if args.video else obs)
+    from .train import make_logger
+
+    logger = make_logger(args.logger, videos_dir or Path(args.checkpoint).parent, name="eval") \
+        if args.logger != "none" else None
     results = []
     for noise in args.noise:
         r = evaluate(policy, env_name, obs, episodes=args.episodes, max_steps=args.max_steps or run.get("eval_max_steps", 200),
                      seed=args.seed, n_envs=args.num_envs, noise=noise, env_kwargs=run.get("env_kwargs", {}),
-                     progress=not args.quiet)
+                     progress=not args.quiet, video_episodes=args.video)
+        for k, video in enumerate(r.pop("videos", [])):
+            name = f"noise{noise:g}_episode{k}.mp4"
+            write_mp4(videos_dir / name, video)
+            print(f"wrote {videos_dir / name} ({video.shape[0]} frames)")
+            if logger is not None:
+                logger.log_video(f"eval/noise{noise:g}/episode{k}", video[None], step=0)   # (1, T, C, H, W)
+        if logger is not None:
+            for key in ("success_rate", "mean_return", "mean_length"):
+                logger.log_scalar(f"eval/noise{noise:g}/{key}", float(r[key]), step=0)
         results.append(r)
     print("| env | obs | noise | episodes | success | return | length |\n|---|---|---|---|---|---|---|")
     for r in results:
@@ -645,6 +668,11 @@ def _parser():
     e.add_argument("--num-envs", type=int, default=1)
     e.add_argument("--noise", type=float, nargs="*", default=[0.0])
     e.add_argument("--json")
+    e.add_argument("--video", type=int, default=0, metavar="N",
+                   help="render N episodes from the simulator's camera (any observation type) to MP4s")
+    e.add_argument("--video-dir", help="where the MP4s go (default: CHECKPOINT.videos/ beside the checkpoint)")
+    e.add_argument("--logger", default="none", choices=("csv", "tensorboard", "wandb", "none"),
+                   help="also log the results and videos through a TorchRL logger")
     e.add_argument("--quiet", action="store_true")
 
     i = sub.add_parser("import", help="external demonstrations (Minari, LeRobot, zarr, HDF5) to a dataset folder")

@@ -5,7 +5,32 @@ import math
 
 import torch
 
-__all__ = ["evaluate"]
+__all__ = ["evaluate", "write_mp4"]
+
+
+def write_mp4(path, frames: torch.Tensor, fps: int = 10) -> None:
+    """``frames`` (T, 3, H, W) uint8 as an H.264 MP4 (PyAV; odd sizes are padded by a pixel), atomically."""
+    import os
+    from pathlib import Path
+
+    try:
+        import av
+    except ImportError:
+        raise ImportError("writing MP4 videos needs PyAV: pip install 'cdp[video]'") from None
+    path = Path(path)
+    x = frames.permute(0, 2, 3, 1).contiguous()                               # (T, H, W, 3)
+    H, W = x.shape[1] + x.shape[1] % 2, x.shape[2] + x.shape[2] % 2
+    x = torch.nn.functional.pad(x, (0, 0, 0, W - x.shape[2], 0, H - x.shape[1])).numpy()
+    tmp = path.with_name(f".{path.name}.tmp")
+    with av.open(str(tmp), "w", format="mp4") as out:
+        stream = out.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
+        for frame in x:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+    os.replace(tmp, path)
 
 
 def _degradations(obs: str, noise: float, dropout: float = 0.0, occlusion: float = 0.0):
@@ -28,7 +53,7 @@ def _degradations(obs: str, noise: float, dropout: float = 0.0, occlusion: float
 def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_steps: int = 200, seed: int = 100_000,
              n_envs: int = 1, noise: float = 0.0, dropout: float = 0.0, occlusion: float = 0.0,
              use_cache: bool | None = None, progress: bool = False,
-             env_kwargs: dict | None = None, return_frames: bool = False) -> dict:
+             env_kwargs: dict | None = None, return_frames: bool = False, video_episodes: int = 0) -> dict:
     """Success rate, mean return, mean best-step reward and mean length of ``policy`` on ``episodes`` episodes.
 
     Episodes end at their first success (MetaWorld's evaluation rule) or at
@@ -39,6 +64,8 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     image or state), as the paper's robustness study does; ``dropout`` loses
     that fraction of a point cloud's points at random, ``occlusion`` hides
     that fraction on one side of the scene (``DropPoints``, ``OccludePoints``).
+    ``video_episodes`` renders the first episodes of the first env from the simulator's camera,
+    whatever the policy observes, into ``out["videos"]`` (``(T, 3, H, W)`` uint8 each).
     """
     for name, value in (("episodes", episodes), ("n_envs", n_envs), ("max_steps", max_steps)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -53,13 +80,24 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     env_kwargs = dict(env_kwargs or {})
     transforms = _degradations(obs, noise, dropout, occlusion)
 
+    from .envs import RenderFrames
+
+    recorder = RenderFrames(max_episodes=video_episodes) if video_episodes else None
+
     def make(i=0):
-        return make_env(env_name, obs=obs, max_steps=max_steps, seed=seed + 1000 * i, obs_frames=policy.config.obs_frames,
-                        terminate_on_success=True, transforms=transforms, **env_kwargs)
+        env = make_env(env_name, obs=obs, max_steps=max_steps, seed=seed + 1000 * i, obs_frames=policy.config.obs_frames,
+                       terminate_on_success=True, transforms=transforms, **env_kwargs)
+        if recorder is not None and i == 0:
+            env.append_transform(recorder)
+        return env
 
     import functools
 
-    env = make() if n_envs == 1 else ParallelEnv(n_envs, [functools.partial(make, i) for i in range(n_envs)])
+    from torchrl.envs import SerialEnv
+
+    # The recorder keeps its frames in this process: its env runs here (SerialEnv), not in a worker.
+    batched = SerialEnv if recorder is not None else ParallelEnv
+    env = make() if n_envs == 1 else batched(n_envs, [functools.partial(make, i) for i in range(n_envs)])
     if n_envs > 1:
         env.set_seed(seed)
     was_training = policy.training
@@ -112,4 +150,9 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     }
     if return_frames and frames:
         out["frames"] = torch.cat(frames)[:max_steps]
+    if recorder is not None:
+        import numpy as np
+
+        done = [ep for ep in recorder.episodes if len(ep) > 1][:video_episodes]
+        out["videos"] = [torch.from_numpy(np.stack(ep)).permute(0, 3, 1, 2).contiguous() for ep in done]
     return out

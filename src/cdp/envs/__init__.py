@@ -11,10 +11,12 @@ from typing import Callable
 
 from torchrl.envs import Compose, EnvBase, GymWrapper, InitTracker, StepCounter, TransformedEnv
 
-from .transforms import DropPoints, FrameStack, GaussianNoise, LowerResolution, OccludePoints, SubsamplePoints
+from .transforms import (DropPoints, FrameStack, GaussianNoise, LowerResolution, OccludePoints, RenderFrames,
+                         SubsamplePoints)
 
 __all__ = ["make_env", "register_env", "list_envs", "default_max_steps", "eval_max_steps", "policy_observation_shapes", "FrameStack",
-           "GaussianNoise", "SubsamplePoints", "DropPoints", "OccludePoints", "LowerResolution", "make_expert"]
+           "GaussianNoise", "SubsamplePoints", "DropPoints", "OccludePoints", "LowerResolution", "make_expert",
+           "RenderFrames"]
 
 # name prefix -> (factory(task, obs=, seed=, terminate_on_success=, **kw) -> gymnasium or TorchRL env,
 #                 tasks, expert factory)

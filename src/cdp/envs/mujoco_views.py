@@ -57,6 +57,13 @@ class MujocoViews(gym.Wrapper):
         self.num_points = num_points
         self._renderers = {}
 
+    def render_frame(self) -> np.ndarray:
+        """A (H, W, 3) uint8 frame from the camera (for evaluation videos, whatever the policy observes)."""
+        return np.ascontiguousarray(self.upright(self._render(depth=False)))
+
+    def upright(self, image: np.ndarray) -> np.ndarray:
+        return image
+
     def _render(self, depth: bool) -> np.ndarray:
         import mujoco
 

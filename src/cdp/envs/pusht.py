@@ -68,6 +68,10 @@ class PushTObservations(gym.Wrapper):
             out["pixels"] = np.ascontiguousarray(base._render().transpose(2, 0, 1))
         return out
 
+    def render_frame(self) -> np.ndarray:
+        """A (H, W, 3) uint8 frame of the scene (for evaluation videos, whatever the policy observes)."""
+        return np.ascontiguousarray(self.env.unwrapped._render())
+
     def reset(self, **kwargs):
         _, info = self.env.reset(**kwargs)
         return self._observe(info), info

@@ -5,7 +5,8 @@ import torch
 from torchrl.data import Unbounded
 from torchrl.envs.transforms import CatFrames, Compose, Transform, UnsqueezeTransform
 
-__all__ = ["FrameStack", "GaussianNoise", "SubsamplePoints", "DropPoints", "OccludePoints", "LowerResolution"]
+__all__ = ["FrameStack", "GaussianNoise", "SubsamplePoints", "DropPoints", "OccludePoints", "LowerResolution",
+           "RenderFrames"]
 
 
 def FrameStack(shapes: dict, n_frames: int) -> Compose:
@@ -172,3 +173,49 @@ class LowerResolution(_ObservationDegradation):
         if obs.dtype == torch.uint8:
             x = x.round().clamp(0, 255).to(torch.uint8)
         return x.reshape(*lead, C, H, W).to(obs.dtype)
+
+
+class RenderFrames(Transform):
+    """Keeps a frame of the simulator's camera at every reset and step, whatever the policy observes.
+
+    The frames go to ``self.episodes`` (a list per episode of ``(H, W, 3)`` uint8 arrays), not into
+    the tensordict, so specs, collectors and buffers are unchanged; the env must run in this process
+    (a ``SerialEnv``, not a ``ParallelEnv``). The base env (or a gym wrapper in it) gives the frame
+    through a ``render_frame()`` method, as cdp's MetaWorld, Adroit, Push-T and ManiSkill3 envs do.
+    """
+
+    def __init__(self, max_episodes: int | None = None):
+        super().__init__(in_keys=[], out_keys=[])
+        self.max_episodes = max_episodes
+        self.episodes: list[list] = []
+        self._render = None
+
+    def _renderer(self):
+        if self._render is None:
+            base = self.parent.base_env
+            chain = [base]
+            env = getattr(base, "_env", None)
+            while env is not None:
+                chain.append(env)
+                env = getattr(env, "env", None)
+            found = next((e.render_frame for e in chain if callable(getattr(e, "render_frame", None))), None)
+            if found is None:
+                raise ValueError(f"RenderFrames: {type(base).__name__} gives no render_frame(); videos need one")
+            self._render = found
+        return self._render
+
+    def _keep(self):
+        return self.max_episodes is None or len(self.episodes) <= self.max_episodes
+
+    def _reset(self, tensordict, tensordict_reset):
+        if self.max_episodes is None or len(self.episodes) < self.max_episodes + 1:
+            self.episodes.append([self._renderer()()])
+        return tensordict_reset
+
+    def _step(self, tensordict, next_tensordict):
+        if self.episodes and self._keep():
+            self.episodes[-1].append(self._renderer()())
+        return next_tensordict
+
+    def forward(self, tensordict):
+        return tensordict
