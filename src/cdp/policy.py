@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 from torch import nn
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.data import Composite
 from torchrl.envs.utils import exploration_type
 
@@ -318,8 +318,30 @@ class CausalDiffusionPolicy(TensorDictSequential):
             "action_dim": self.action_dim,
             "obs_shapes": [[list(k) if isinstance(k, tuple) else k, list(s)] for k, s in self.obs_shapes.items()],
             "encoder": recipe,
+            # How the policy was composed where it departs from what its config builds (see describe_part).
+            "encoder_part": None if recipe is not None else _describe_or_none(enc),
+            "parts": self._composition(),
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
+
+    def _composition(self) -> dict:
+        """``{"blocks.<i>.<part>": description}`` for every block part that is not the config's own."""
+        from .modules.transformer import CausalActionBlock
+
+        default = CausalActionBlock.from_config(self.config)
+        out = {}
+        for i, block in enumerate(self.sampler.transformer.blocks):
+            if not isinstance(block, CausalActionBlock):
+                raise ValueError(f"block {i} is a {type(block).__name__}; a policy saves CausalActionBlocks (replace "
+                                 "its parts: CausalActionBlock(cta, conditioning, mlp))")
+            for name in ("cta", "conditioning", "mlp"):
+                try:
+                    described = describe_part(block[name], f"blocks.{i}.{name}")
+                except ValueError as err:  # saved all the same (training must not stop); loading it says why
+                    described = {"unrecorded": str(err)}
+                if described != describe_part(default[name], name):
+                    out[f"blocks.{i}.{name}"] = described
+        return out
 
     def save(self, path) -> None:
         """Write the policy to ``path`` atomically (a temporary file, then a rename)."""
@@ -338,10 +360,13 @@ class CausalDiffusionPolicy(TensorDictSequential):
                      if getattr(config, k) != v]
             raise ValueError(f"{source} was saved with a different config ({'; '.join(diffs)})")
         shapes = {tuple(k) if isinstance(k, list) else k: tuple(s) for k, s in payload["obs_shapes"]}
+        if encoder is None and payload["encoder"] is None and payload.get("encoder_part"):
+            encoder = build_part(payload["encoder_part"], f"{source}: the encoder")
         if encoder is None:
             recipe = payload["encoder"]
             if recipe is None:
-                raise ValueError(f"{source} was saved with a custom encoder: pass encoder=... to load it")
+                raise ValueError(f"{source} was saved with a custom encoder that records no build_kwargs(): pass "
+                                 "encoder=... to load it")
             known = {c.__name__: c for c in ENCODERS.values()}
             if not isinstance(recipe, dict) or recipe.get("class") not in known or not isinstance(recipe.get("kwargs"), dict):
                 name = recipe.get("class") if isinstance(recipe, dict) else recipe
@@ -355,12 +380,28 @@ class CausalDiffusionPolicy(TensorDictSequential):
                 raise ValueError(f"{source}: its {recipe['class']} cannot be built from the recorded keyword "
                                  f"arguments ({err})") from None
         policy = cls(encoder, payload["action_dim"], saved, shapes)
+        if payload.get("parts"):
+            policy._recompose(payload["parts"], source)
         state = payload["state_dict"]
         if payload.get("version", 1) == 1 and isinstance(state, dict):
             state = _upgrade_v1(state)
         _check_state_dict(policy, state, source)
         policy.load_state_dict(state)
         return policy
+
+    def _recompose(self, parts: dict, source: str) -> None:
+        from .modules.transformer import CausalActionBlock
+
+        blocks = self.sampler.transformer.blocks
+        for where, described in parts.items():
+            _, i, name = where.split(".")
+            i = int(i)
+            if not (0 <= i < len(blocks)) or name not in ("cta", "conditioning", "mlp"):
+                raise ValueError(f"{source}: records a part {where!r} this policy does not have")
+            block = blocks[i]
+            kept = {n: block[n] for n in ("cta", "conditioning", "mlp")}
+            kept[name] = build_part(described, f"{source}: {where}")
+            blocks[i] = CausalActionBlock(**kept)
 
     @classmethod
     def load(cls, path, config: CDPConfig | None = None, encoder=None, map_location="cpu") -> "CausalDiffusionPolicy":
@@ -409,6 +450,71 @@ def _upgrade_v1(state: dict) -> dict:
         m = pattern.fullmatch(key)
         out[f"{m[1]}.module.{_V1_BLOCK_PARTS[m[2]]}.{m[3]}" if m else key] = value
     return out
+
+
+def _keys(keys):
+    return [list(k) if isinstance(k, tuple) else k for k in keys]
+
+
+def describe_part(obj, where: str = "part") -> dict:
+    """How to rebuild a part, in plain types a checkpoint keeps: a ``TensorDictModule`` (its keys and
+    inner module), a ``TensorDictSequential`` (its parts in order), or a module whose class has
+    ``build_kwargs()`` (its import path and constructor keyword arguments). Anything else is an
+    error naming the part: give its class a ``build_kwargs()`` to save it."""
+    if type(obj) is TensorDictModule:
+        return {"tdmodule": describe_part(obj.module, where), "in_keys": _keys(obj.in_keys),
+                "out_keys": _keys(obj.out_keys)}
+    if type(obj) is TensorDictSequential:
+        return {"sequential": [describe_part(m, f"{where}[{j}]") for j, m in enumerate(obj.module)]}
+    build = getattr(obj, "build_kwargs", None)
+    if callable(build):
+        cls = type(obj)
+        return {"class": f"{cls.__module__}:{cls.__qualname__}", "kwargs": build()}
+    raise ValueError(f"{where}: cannot record how to rebuild a {type(obj).__module__}.{type(obj).__qualname__}: give "
+                     "its class a build_kwargs() method returning its constructor's keyword arguments")
+
+
+def _describe_or_none(obj):
+    try:
+        return describe_part(obj)
+    except ValueError:
+        return None
+
+
+def build_part(described: dict, where: str):
+    """The part :func:`describe_part` described, freshly built (weights come from the state dict)."""
+    import importlib
+
+    def key(k):
+        return tuple(k) if isinstance(k, list) else k
+
+    if not isinstance(described, dict):
+        raise ValueError(f"{where}: a malformed part description ({str(described)[:100]})")
+    if "unrecorded" in described:
+        raise ValueError(f"{where}: the policy was saved with a part it could not record ({described['unrecorded']})")
+    if "tdmodule" in described:
+        return TensorDictModule(build_part(described["tdmodule"], where), in_keys=[key(k) for k in described["in_keys"]],
+                                out_keys=[key(k) for k in described["out_keys"]])
+    if "sequential" in described:
+        return TensorDictSequential(*[build_part(d, where) for d in described["sequential"]])
+    path = described.get("class")
+    if not isinstance(path, str) or ":" not in path or not isinstance(described.get("kwargs"), dict):
+        raise ValueError(f"{where}: a malformed part description ({str(described)[:100]})")
+    module_name, qualname = path.split(":", 1)
+    try:
+        target = importlib.import_module(module_name)
+        for attr in qualname.split("."):
+            target = getattr(target, attr)
+    except Exception as err:
+        raise ValueError(f"{where}: its class {path} cannot be imported ({type(err).__name__}: {err}); install or "
+                         "put on the path the package that defines it") from None
+    kwargs = dict(described["kwargs"])
+    if "shapes" in kwargs and isinstance(kwargs["shapes"], list):  # an encoder's shapes, as its recipe keeps them
+        kwargs["shapes"] = {key(k): tuple(s) for k, s in kwargs["shapes"]}
+    try:
+        return target(**kwargs)
+    except Exception as err:
+        raise ValueError(f"{where}: {path} cannot be built from its recorded arguments ({err})") from None
 
 
 def _check_state_dict(module: nn.Module, state: dict, source: str) -> None:

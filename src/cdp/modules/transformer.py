@@ -212,6 +212,14 @@ def _with_targets(hist_hist, history_mask, n_targets):
     return torch.cat([top, bottom], dim=1)                                      # (B, Lq+M, L+M)
 
 
+class Rebuildable:
+    """A part a checkpoint can rebuild: ``build_kwargs()`` gives its constructor's keyword arguments (kept in
+    ``self.args``). A part of your own saves and loads with the policy when it has such a method."""
+
+    def build_kwargs(self) -> dict:
+        return dict(self.args)
+
+
 class CTAMask(nn.Module):
     """The CTA mask as a module (keys :data:`MASK_KEYS`): rows for the computed history, then the targets.
 
@@ -280,7 +288,7 @@ def _attention(q, k, v, mask=None, dropout_p=0.0):
     return a @ v                                                              # (N, H, T, d)
 
 
-class CausalTemporalAttention(nn.Module):
+class CausalTemporalAttention(Rebuildable, nn.Module):
     """CTA: pre-norm self-attention over ``[history, targets]`` under the mask, with this layer's K/V cache.
 
     Keys :data:`CTA_KEYS`. The queries' own keys come after the cached
@@ -301,6 +309,7 @@ class CausalTemporalAttention(nn.Module):
 
     def __init__(self, d_model: int, n_heads: int, dropout: float = 0.0):
         super().__init__()
+        self.args = dict(d_model=d_model, n_heads=n_heads, dropout=dropout)  # how a checkpoint rebuilds it
         self.n_heads = n_heads
         self.ln = nn.LayerNorm(d_model)
         self.qkv = nn.Linear(d_model, 3 * d_model)
@@ -327,7 +336,7 @@ class CausalTemporalAttention(nn.Module):
         return x[:, :n_hist], x[:, n_hist:], k[:, :, :n_hist], v[:, :, :n_hist]
 
 
-class VisualActionCrossAttention(nn.Module):
+class VisualActionCrossAttention(Rebuildable, nn.Module):
     """VACA: pre-norm cross-attention from the action tokens to their memory ``[t_emb, obs tokens]``.
 
     Keys :data:`CONDITIONING_KEYS`. The targets attend to the current
@@ -346,6 +355,7 @@ class VisualActionCrossAttention(nn.Module):
 
     def __init__(self, d_model: int, n_heads: int, dropout: float = 0.0):
         super().__init__()
+        self.args = dict(d_model=d_model, n_heads=n_heads, dropout=dropout)
         self.n_heads = n_heads
         self.ln = nn.LayerNorm(d_model)
         self.q = nn.Linear(d_model, d_model)
@@ -386,7 +396,7 @@ class VisualActionCrossAttention(nn.Module):
         return history, targets
 
 
-class FiLMConditioning(nn.Module):
+class FiLMConditioning(Rebuildable, nn.Module):
     """FiLM in place of VACA (keys :data:`CONDITIONING_KEYS`): the memory scales and shifts the tokens.
 
     How Diffusion Policy's U-Net, DP3 and LeRobot condition: no attention to
@@ -405,6 +415,7 @@ class FiLMConditioning(nn.Module):
 
     def __init__(self, d_model: int, dropout: float = 0.0):
         super().__init__()
+        self.args = dict(d_model=d_model, dropout=dropout)
         self.ln = nn.LayerNorm(d_model)
         self.film = nn.Sequential(Mish(), nn.Linear(2 * d_model, 2 * d_model))
         self.proj = nn.Linear(d_model, d_model)
@@ -425,7 +436,7 @@ class FiLMConditioning(nn.Module):
         return history, targets
 
 
-class ActionMLP(nn.Module):
+class ActionMLP(Rebuildable, nn.Module):
     """The block's pre-norm MLP over every action token (keys :data:`MLP_KEYS`).
 
     Example:
@@ -437,6 +448,7 @@ class ActionMLP(nn.Module):
 
     def __init__(self, d_model: int, mlp_ratio: int = 4, dropout: float = 0.0):
         super().__init__()
+        self.args = dict(d_model=d_model, mlp_ratio=mlp_ratio, dropout=dropout)
         self.ln = nn.LayerNorm(d_model)
         self.net = nn.Sequential(
             nn.Linear(d_model, mlp_ratio * d_model), Mish(),
