@@ -78,3 +78,15 @@ def reference_windows(frames, cfg, obs_keys, t):
     }, batch_size=[B]))
     td.set("step", t - start)
     return td
+
+
+def one_line_error(capsys, argv, *needles):
+    """``cdp argv`` exits 2 with one line ``cdp: error: ...`` holding every needle; returns the line."""
+    from cdp.cli import main as cli
+
+    assert cli(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("cdp: error: "), err
+    for needle in needles:
+        assert needle in err[0], err[0]
+    return err[0]

@@ -20,6 +20,7 @@ from cdp.data import DemoDataset
 from cdp.train import LOCK, Trainer, TrainConfig
 
 from helpers import TINY as _TINY  # noqa: E402
+from helpers import one_line_error  # noqa: E402
 
 TINY = [*_TINY, "dropout=0.1"]  # dropout on: the seed must fix it too
 CFG = CDPConfig(history=8, n_valid=4, n_redundant=0, chunk=4, d_model=32, n_layers=1, cyclic_period=16)
@@ -28,15 +29,6 @@ CFG = CDPConfig(history=8, n_valid=4, n_redundant=0, chunk=4, d_model=32, n_laye
 @pytest.fixture
 def data(reach_data):
     return reach_data
-
-
-def one_line_error(capsys, argv, *needles):
-    assert cli(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("cdp: error: "), err
-    for needle in needles:
-        assert needle in err[0], err[0]
-    return err[0]
 
 
 # -- accepted and wrong ---------------------------------------------------------------------------

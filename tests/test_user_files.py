@@ -16,6 +16,7 @@ import torch
 from cdp.cli import main as cli
 from cdp.data import DatasetError, DemoDataset
 from helpers import TINY
+from helpers import one_line_error as refused
 
 
 def snapshot(*paths):
@@ -27,15 +28,6 @@ def snapshot(*paths):
             st = os.lstat(p)
             out[str(p)] = (hashlib.sha256(p.read_bytes()).hexdigest(), st.st_size, st.st_mtime_ns)
     return out
-
-
-def refused(capsys, argv, *needles):
-    assert cli(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("cdp: error: "), err
-    for needle in needles:
-        assert needle in err[0], err[0]
-    return err[0]
 
 
 def train(data, out, *extra):

@@ -47,14 +47,19 @@ def reference_of(frames, stacked=False):
     return ref, where
 
 
+def reference_index(flat, where):
+    """Each frame's place among the reference frames, by its (trajectory id, step)."""
+    return torch.tensor([where[(int(a), int(b))] for a, b in zip(flat["collector", "traj_ids"].reshape(-1),
+                                                                  flat["step_count"].reshape(-1))])
+
+
 def assert_windows_match(rb, stored, ref, where, check_step=True, stacked_ref=False):
     """Every stored frame's window equals the reference window of the same (trajectory, step)."""
     n = stored.batch_size.numel()
     flat = stored.reshape(n)
     t = torch.arange(n)
     w = assemble_windows(rb.sampler.sample_at(rb.storage, t), CFG, ["observation"])
-    r_index = torch.tensor([where[(int(a), int(b))] for a, b in zip(flat["collector", "traj_ids"].reshape(-1),
-                                                                     flat["step_count"].reshape(-1))])
+    r_index = reference_index(flat, where)
     if stacked_ref:  # one stored (stacked) observation per window slot
         expected = reference_windows(ref, CFG.replace(obs_frames=1), ["observation"], r_index)
         expected["observation"] = expected["observation"].squeeze(1)
@@ -156,9 +161,7 @@ def test_done_flags_alone_split_each_env_stream(batches):
     t = torch.arange(len(rb))
     w = assemble_windows(rb.sampler.sample_at(rb.storage, t), CFG, ["observation"])
     stored = torch.stack(batches, 0).permute(0, 2, 1).reshape(-1)     # what the [time, env] storage holds, flat
-    r_index = torch.tensor([where[(int(a), int(b))] for a, b in zip(stored["collector", "traj_ids"].reshape(-1),
-                                                                     stored["step_count"].reshape(-1))])
-    expected = reference_windows(ref, CFG, ["observation"], r_index)
+    expected = reference_windows(ref, CFG, ["observation"], reference_index(stored, where))
     for key in expected.keys(True, True):
         assert torch.equal(w[key], expected[key]), key
 

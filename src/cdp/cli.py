@@ -554,6 +554,18 @@ def cmd_eval(args):
     obs = args.obs or run.get("obs", "state")
     if env_name is None:
         raise CLIError(f"{args.checkpoint} does not say its env: pass --env")
+    from .envs.transforms import TEMPORAL, temporal_degradation
+
+    degrade = {}
+    for pair in args.degrade or []:
+        name, _, value = pair.partition("=")
+        if name not in TEMPORAL or not value:
+            raise CLIError(f"--degrade {pair}: give NAME=VALUE, NAME one of "
+                           + "; ".join(f"{k}={v}" for k, v in TEMPORAL.items()))
+        if name in degrade:
+            raise CLIError(f"--degrade {name}: given twice")
+        temporal_degradation(name, value)   # a bad value is one line now, not after the checkpoint loads
+        degrade[name] = value
     videos_dir = None
     if args.video:
         import importlib.util
@@ -571,7 +583,7 @@ def cmd_eval(args):
     for noise in args.noise:
         r = evaluate(policy, env_name, obs, episodes=args.episodes, max_steps=args.max_steps or run.get("eval_max_steps", 200),
                      seed=args.seed, n_envs=args.num_envs, noise=noise, env_kwargs=run.get("env_kwargs", {}),
-                     progress=not args.quiet, video_episodes=args.video)
+                     progress=not args.quiet, video_episodes=args.video, degrade=degrade)
         for k, video in enumerate(r.pop("videos", [])):
             name = f"noise{noise:g}_episode{k}.mp4"
             write_mp4(videos_dir / name, video)
@@ -582,15 +594,41 @@ def cmd_eval(args):
             for key in ("success_rate", "mean_return", "mean_length"):
                 logger.log_scalar(f"eval/noise{noise:g}/{key}", float(r[key]), step=0)
         results.append(r)
-    print("| env | obs | noise | episodes | success | return | length |\n|---|---|---|---|---|---|---|")
+    shown = " ".join(f"{k}={v}" for k, v in degrade.items()) or "none"
+    print("| env | obs | noise | degradation | episodes | success | return | length |\n|---|---|---|---|---|---|---|---|")
     for r in results:
-        print(f"| {r['env']} | {r['obs']} | {r['noise']} | {r['episodes']} | {r['success_rate']:.0%} | "
+        print(f"| {r['env']} | {r['obs']} | {r['noise']} | {shown} | {r['episodes']} | {r['success_rate']:.0%} | "
               f"{r['mean_return']:.1f} | {r['mean_length']:.1f} |")
     from .folders import write_json_atomic
 
     write_json_atomic(out, {"checkpoint": str(args.checkpoint), "results": results})
     print(f"wrote {out}")
     return results
+
+
+def cmd_history_use(args):
+    """The history-use diagnostic of a checkpoint on its dataset (or --data)."""
+    from .data import DemoDataset
+    from .diagnose import format_table, history_use
+    from .policy import CausalDiffusionPolicy, read_checkpoint
+
+    _at_least("--windows", args.windows, 2)
+    _at_least("--shift", args.shift, 1)
+    ckpt = read_checkpoint(args.checkpoint)
+    run = ckpt.get("run", {}) if isinstance(ckpt, dict) else {}
+    data = args.data or (Path(run["data"]) if run.get("data") else None)
+    if data is None:
+        raise CLIError(f"{args.checkpoint} does not say its dataset: pass --data")
+    if args.json:
+        _check_writable(Path(args.json), "--json")
+    policy = CausalDiffusionPolicy.load(args.checkpoint)
+    result = history_use(policy, DemoDataset.load(data), windows=args.windows, seed=args.seed, shift=args.shift)
+    print(format_table(result))
+    if args.json:
+        from .folders import write_json_atomic
+
+        write_json_atomic(Path(args.json), {"checkpoint": str(args.checkpoint), "data": str(data), **result})
+    return result
 
 
 def cmd_quickstart(args):
@@ -668,6 +706,8 @@ def _parser():
     e.add_argument("--num-envs", type=int, default=1)
     e.add_argument("--noise", type=float, nargs="*", default=[0.0])
     e.add_argument("--json")
+    e.add_argument("--degrade", nargs="+", metavar="NAME=VALUE",
+                   help="temporal degradations at evaluation: frozen=P[,K] dropped=P latency=D blackout=K[,zeros|last]")
     e.add_argument("--video", type=int, default=0, metavar="N",
                    help="render N episodes from the simulator's camera (any observation type) to MP4s")
     e.add_argument("--video-dir", help="where the MP4s go (default: CHECKPOINT.videos/ beside the checkpoint)")
@@ -691,6 +731,15 @@ def _parser():
     i.add_argument("--local", action="store_true", help="Minari: read the local cache ($MINARI_DATASETS_PATH)")
     i.add_argument("--out", required=True, type=Path)
 
+    h = sub.add_parser("history-use", help="does a checkpoint read its action history? (loss and actions with "
+                       "its history swapped)")
+    h.add_argument("--checkpoint", required=True, type=Path)
+    h.add_argument("--data", type=Path, help="the windows' dataset (default: the one the run trained on)")
+    h.add_argument("--windows", type=int, default=256)
+    h.add_argument("--seed", type=int, default=0)
+    h.add_argument("--shift", type=int, help="steps back for the shifted history (default: the history length)")
+    h.add_argument("--json")
+
     q = sub.add_parser("quickstart", help="demos -> train -> eval on MetaWorld reach, in minutes on a CPU")
     q.add_argument("--out", default="outputs/quickstart", type=Path)
     q.add_argument("--policy", default="cdp", choices=("cdp", "dp"))
@@ -712,7 +761,7 @@ def main(argv=None) -> int:
 
     try:
         {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "import": cmd_import,
-         "quickstart": cmd_quickstart}[args.command](args)
+         "history-use": cmd_history_use, "quickstart": cmd_quickstart}[args.command](args)
     except (CLIError, DatasetError, ValueError, KeyError, RuntimeError, FloatingPointError, OSError, ImportError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         if isinstance(err, KeyError) and isinstance(message, str) and message.isidentifier():

@@ -53,7 +53,8 @@ def _degradations(obs: str, noise: float, dropout: float = 0.0, occlusion: float
 def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_steps: int = 200, seed: int = 100_000,
              n_envs: int = 1, noise: float = 0.0, dropout: float = 0.0, occlusion: float = 0.0,
              use_cache: bool | None = None, progress: bool = False,
-             env_kwargs: dict | None = None, return_frames: bool = False, video_episodes: int = 0) -> dict:
+             env_kwargs: dict | None = None, return_frames: bool = False, video_episodes: int = 0,
+             degrade: dict | None = None) -> dict:
     """Success rate, mean return, mean best-step reward and mean length of ``policy`` on ``episodes`` episodes.
 
     Episodes end at their first success (MetaWorld's evaluation rule) or at
@@ -64,6 +65,9 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     image or state), as the paper's robustness study does; ``dropout`` loses
     that fraction of a point cloud's points at random, ``occlusion`` hides
     that fraction on one side of the scene (``DropPoints``, ``OccludePoints``).
+    ``degrade`` adds temporal degradations, ``{name: value}`` as ``cdp eval --degrade`` takes them
+    (``{"latency": "3", "frozen": "0.05,10"}``, see :data:`cdp.envs.transforms.TEMPORAL`), to every
+    observation key, seeded from ``seed``; each env gets its own seed.
     ``video_episodes`` renders the first episodes of the first env from the simulator's camera,
     whatever the policy observes, into ``out["videos"]`` (``(T, 3, H, W)`` uint8 each).
     """
@@ -84,9 +88,16 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
 
     recorder = RenderFrames(max_episodes=video_episodes) if video_episodes else None
 
+    from .envs.transforms import temporal_degradation
+
+    for name, value in (degrade or {}).items():  # checked here, before any env is built
+        temporal_degradation(name, str(value))
+
     def make(i=0):
+        temporal = tuple(temporal_degradation(n, str(v), seed=seed + 1000 * i + j)
+                         for j, (n, v) in enumerate((degrade or {}).items()))
         env = make_env(env_name, obs=obs, max_steps=max_steps, seed=seed + 1000 * i, obs_frames=policy.config.obs_frames,
-                       terminate_on_success=True, transforms=transforms, **env_kwargs)
+                       terminate_on_success=True, transforms=transforms + temporal, **env_kwargs)
         if recorder is not None and i == 0:
             env.append_transform(recorder)
         return env
@@ -146,7 +157,7 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
         "mean_length": sum(e["length"] for e in eps) / len(eps),
         # The best step of each episode (Push-T: coverage / 0.95, capped at 1; MetaWorld: success flags).
         "mean_max_reward": sum(e["max_reward"] for e in eps) / len(eps),
-        "env": env_name, "obs": obs, "noise": noise, "seed": seed,
+        "env": env_name, "obs": obs, "noise": noise, "seed": seed, "degrade": dict(degrade or {}),
     }
     if return_frames and frames:
         out["frames"] = torch.cat(frames)[:max_steps]

@@ -29,6 +29,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from ..folders import fsync_dir, write_json_atomic
+
 __all__ = ["DemoDataset", "DatasetError", "FORMAT", "META"]
 
 META = "meta.json"
@@ -92,17 +94,6 @@ def _write_bytes(f, tensor: torch.Tensor) -> tuple[int, str]:
     return n, h.hexdigest()
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _digest(value) -> str:
     return hashlib.sha256(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -135,18 +126,7 @@ def _check_seal(meta_file: Path, meta: dict) -> None:
 def _write_meta(folder: Path, meta: dict) -> None:
     meta = {**meta, "format": FORMAT}
     meta["seal"] = _seal(meta)
-    fd, tmp = tempfile.mkstemp(prefix=f".{META}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(meta, f, indent=2, default=str)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, folder / META)
-        _fsync_dir(folder)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_json_atomic(folder / META, meta)
 
 
 class DemoDataset:
@@ -257,7 +237,7 @@ class DemoDataset:
                 shutil.rmtree(old, ignore_errors=True)
             else:
                 os.replace(tmp, path)
-            _fsync_dir(path.parent)
+            fsync_dir(path.parent)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise

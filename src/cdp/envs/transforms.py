@@ -6,7 +6,8 @@ from torchrl.data import Unbounded
 from torchrl.envs.transforms import CatFrames, Compose, Transform, UnsqueezeTransform
 
 __all__ = ["FrameStack", "GaussianNoise", "SubsamplePoints", "DropPoints", "OccludePoints", "LowerResolution",
-           "RenderFrames"]
+           "RenderFrames", "FrozenSensor", "DroppedFrames", "ObservationLatency", "Blackout", "TEMPORAL",
+           "temporal_degradation"]
 
 
 def FrameStack(shapes: dict, n_frames: int) -> Compose:
@@ -173,6 +174,179 @@ class LowerResolution(_ObservationDegradation):
         if obs.dtype == torch.uint8:
             x = x.round().clamp(0, 255).to(torch.uint8)
         return x.reshape(*lead, C, H, W).to(obs.dtype)
+
+
+class _TemporalDegradation(Transform):
+    """Observations that stop arriving or arrive late: at every step the policy's frame (of every key in
+    ``keys``, together, as one sensor's) is the true one or an earlier one, by a seeded pattern.
+
+    Applied to single frames before the policy's frame stacking, so a stale frame is stale in the stack
+    too; shapes and dtypes are kept. ``self.pattern`` logs, per step, how many steps old the delivered
+    frame is (0 = fresh; -1 = blacked out with zeros), for tests and reports. Evaluation only: training
+    data stays clean, as in the paper.
+    """
+
+    def __init__(self, keys=None, seed: int | None = None):
+        keys = None if keys is None else [keys] if isinstance(keys, (str, tuple)) else list(keys)
+        super().__init__(in_keys=keys or [], out_keys=keys or [])
+        self.keys = keys   # None: every observation the env gives (found at the first reset)
+        self.generator = torch.Generator().manual_seed(0 if seed is None else seed)
+        self.pattern: list[int] = []
+
+    def _rand(self) -> float:
+        return float(torch.rand((), generator=self.generator))
+
+    def _reset(self, tensordict, tensordict_reset):
+        if self.keys is None:
+            skip = {"expert_state", "success", "done", "terminated", "truncated", "step_count", "is_init"}
+            self.keys = [k for k in tensordict_reset.keys() if k not in skip
+                         and isinstance(tensordict_reset.get(k), torch.Tensor)]
+            self.in_keys, self.out_keys = list(self.keys), list(self.keys)
+        self._history = [tensordict_reset.select(*self.in_keys).clone()]   # true frames, oldest first
+        self._t = 0
+        self._start_episode()
+        self.pattern.append(0)
+        return tensordict_reset
+
+    def _start_episode(self):
+        pass
+
+    def _step(self, tensordict, next_tensordict):
+        self._t += 1
+        self._history.append(next_tensordict.select(*self.in_keys).clone())
+        age = self._age()                                   # how many steps old the delivered frame is
+        self._history = self._history[-(self._max_age() + 1):]
+        self.pattern.append(age)
+        if age == -1:
+            for key in self.in_keys:
+                next_tensordict.set(key, torch.zeros_like(next_tensordict.get(key)))
+        elif age > 0:
+            old = self._history[max(0, len(self._history) - 1 - age)]
+            for key in self.in_keys:
+                next_tensordict.set(key, old.get(key).clone())
+        return next_tensordict
+
+    def _max_age(self) -> int:
+        raise NotImplementedError
+
+    def _age(self) -> int:
+        raise NotImplementedError
+
+    def forward(self, tensordict):
+        return tensordict
+
+
+class FrozenSensor(_TemporalDegradation):
+    """With probability ``p`` at each step a stall starts: the last frame delivered repeats for ``k`` steps.
+    A stall starts only after a fresh frame (the sensor delivers between stalls)."""
+
+    def __init__(self, keys=None, p: float = 0.05, k: int = 5, seed: int | None = None):
+        super().__init__(keys, seed)
+        if not 0 <= p <= 1 or k < 1:
+            raise ValueError(f"FrozenSensor: p must lie in [0, 1] and k be >= 1, got p={p}, k={k}")
+        self.p, self.k = float(p), int(k)
+
+    def _start_episode(self):
+        self._stall_left, self._stall_age = 0, 0
+
+    def _max_age(self):
+        return self.k
+
+    def _age(self):
+        fresh_before = self._stall_left == 0 and self._stall_age == 0
+        if self._stall_left == 0:
+            self._stall_age = 0
+        if fresh_before and self._rand() < self.p:
+            self._stall_left, self._stall_age = self.k, 0
+        if self._stall_left:
+            self._stall_left -= 1
+            self._stall_age += 1
+            return min(self._stall_age, self._t)
+        return 0
+
+
+class DroppedFrames(_TemporalDegradation):
+    """Each step's frame is lost with probability ``p`` and the previous delivered frame is seen again
+    (consecutive losses repeat the same frame)."""
+
+    def __init__(self, keys=None, p: float = 0.1, seed: int | None = None):
+        super().__init__(keys, seed)
+        if not 0 <= p <= 1:
+            raise ValueError(f"DroppedFrames: p must lie in [0, 1], got {p}")
+        self.p = float(p)
+
+    def _start_episode(self):
+        self._age_now = 0
+
+    def _max_age(self):
+        return max(1, self._age_now + 1)
+
+    def _age(self):
+        self._age_now = min(self._age_now + 1, self._t) if self._rand() < self.p else 0
+        return self._age_now
+
+
+class ObservationLatency(_TemporalDegradation):
+    """The policy sees the frame from ``d`` steps earlier (the episode's first frame until then)."""
+
+    def __init__(self, keys=None, d: int = 1):
+        super().__init__(keys)
+        if d < 0:
+            raise ValueError(f"ObservationLatency: d must be >= 0, got {d}")
+        self.d = int(d)
+
+    def _max_age(self):
+        return self.d
+
+    def _age(self):
+        return min(self.d, self._t)
+
+
+class Blackout(_TemporalDegradation):
+    """``k`` steps without a sensor, from a random step in ``[1, start_within]`` of each episode: zeros
+    (``fill="zeros"``) or the last frame before it (``fill="last"``)."""
+
+    def __init__(self, keys=None, k: int = 10, fill: str = "zeros", start_within: int = 50, seed: int | None = None):
+        super().__init__(keys, seed)
+        if k < 1 or fill not in ("zeros", "last") or start_within < 1:
+            raise ValueError(f"Blackout: k >= 1, fill 'zeros' or 'last', start_within >= 1; got {k}, {fill!r}, "
+                             f"{start_within}")
+        self.k, self.fill, self.start_within = int(k), fill, int(start_within)
+
+    def _start_episode(self):
+        self._start = 1 + int(torch.randint(self.start_within, (), generator=self.generator))
+
+    def _max_age(self):
+        return self.k
+
+    def _age(self):
+        if not self._start <= self._t < self._start + self.k:
+            return 0
+        return -1 if self.fill == "zeros" else self._t - self._start + 1
+
+
+def temporal_degradation(name: str, value: str, keys=None, seed: int = 0):
+    """A temporal degradation from ``cdp eval --degrade NAME=VALUE`` (see :data:`TEMPORAL`)."""
+    parts = value.split(",")
+    try:
+        if name == "frozen":
+            return FrozenSensor(keys, float(parts[0]), int(parts[1]) if len(parts) > 1 else 5, seed=seed)
+        if name == "dropped":
+            return DroppedFrames(keys, float(parts[0]), seed=seed)
+        if name == "latency":
+            return ObservationLatency(keys, int(parts[0]))
+        if name == "blackout":
+            return Blackout(keys, int(parts[0]), fill=parts[1] if len(parts) > 1 else "zeros", seed=seed)
+    except (ValueError, IndexError) as err:
+        raise ValueError(f"--degrade {name}={value}: {err}") from None
+    raise ValueError(f"--degrade {name}: not a degradation (one of {', '.join(TEMPORAL)})")
+
+
+# The temporal degradations by the name `cdp eval --degrade NAME=VALUE` gives them, and their VALUE.
+TEMPORAL = {"frozen": "P[,K]: a stall starts with probability P a step, K steps (default 5)",
+            "dropped": "P: each frame lost with probability P",
+            "latency": "D: frames D steps late",
+            "blackout": "K[,zeros|last]: K steps without the sensor, once an episode"}
 
 
 class RenderFrames(Transform):
