@@ -90,3 +90,29 @@ def test_a_part_without_build_kwargs_saves_and_says_why_it_cannot_load(tmp_path)
     policy.save(tmp_path / "p.pt")
     with pytest.raises(ValueError, match="blocks.0.mlp.*give its class a build_kwargs"):
         CausalDiffusionPolicy.load(tmp_path / "p.pt")
+
+
+def test_parts_run_as_tensordict_modules_hooks_fire_and_selected_keys_hold():
+    from cdp.modules import ActionMLP, Part, run_module
+
+    cfg = CDPConfig(history=4, n_valid=2, n_redundant=1, chunk=2, d_model=16, n_layers=2, n_heads=2, cyclic_period=8,
+                    dropout=0.0, num_inference_steps=3)
+    policy = CausalDiffusionPolicy.from_specs(Composite(observation=Unbounded(shape=(2, 5))), Unbounded(shape=(3,)),
+                                              cfg, seed=0).eval()
+    calls = []
+    policy.sampler.transformer.blocks[0]["cta"].register_forward_hook(lambda m, i, o: calls.append(type(m).__name__))
+    act(policy)
+    assert calls == ["Part"] * cfg.num_inference_steps          # once per denoising step, through the public call
+    # A user's TensorDictModule with keyword dispatch, and a Part whose out_keys were narrowed.
+    double = TensorDictModule(lambda history, targets: (2 * history, 2 * targets),
+                              in_keys={"history": "history", "targets": "targets"}, out_keys=["history", "targets"])
+    env = {"history": torch.ones(1, 4, 16), "targets": torch.ones(1, 2, 16)}
+    run_module(double, env)
+    assert env["history"].eq(2).all() and env["targets"].eq(2).all()
+    mlp = Part(ActionMLP(16), *MLP_KEYS)
+    mlp.select_out_keys("targets")
+    history = torch.randn(1, 4, 16)
+    env = run_module(mlp, {"history": history, "targets": torch.randn(1, 2, 16)})
+    assert env["history"] is history                            # not selected: not written
+    with pytest.raises(TypeError, match="lists"):
+        Part(ActionMLP(16), {"history": "history"}, ["history"])

@@ -262,3 +262,19 @@ def test_the_torchrl_lerobot_buffer_trains_through_the_window_sampler(tmp_path):
     trainer = Trainer(policy, rb, TrainConfig(steps=2, batch_size=4, warmup_steps=1), tmp_path / "run", progress=False)
     trainer.fit()
     assert trainer.step == 2
+
+
+def test_an_import_given_an_env_is_checked_against_it(tmp_path, capsys):
+    import zarr
+
+    path = tmp_path / "reach.zarr"
+    root = zarr.open_group(str(path), mode="w", zarr_format=2)
+    root.create_group("data").create_array("observation", data=RNG.normal(size=(N, 39)).astype(np.float32))
+    root["data"].create_array("action", data=RNG.normal(size=(N, 4)).astype(np.float32))
+    root.create_group("meta").create_array("episode_ends", data=np.cumsum(LENGTHS).astype(np.int64))
+    assert cli(["import", "--zarr", str(path), "--env", "metaworld/reach", "--out", str(tmp_path / "ok")]) == 0
+    assert DemoDataset.load(tmp_path / "ok").meta["env"] == "metaworld/reach"
+    root["data"].create_array("state", data=RNG.normal(size=(N, 5)).astype(np.float32))
+    assert cli(["import", "--zarr", str(path), "--env", "metaworld/reach", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert "'state' is not one metaworld/reach (state) gives" in err and not (tmp_path / "bad").exists()

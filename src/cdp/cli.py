@@ -554,6 +554,16 @@ def cmd_eval(args):
     obs = args.obs or run.get("obs", "state")
     if env_name is None:
         raise CLIError(f"{args.checkpoint} does not say its env: pass --env")
+    from .envs import _lookup
+
+    try:
+        _lookup(env_name)
+    except ValueError as err:
+        raise CLIError(str(err)) from None
+    # Built once now: an env_kwargs the env does not take, or actions of another size, fail before the episodes.
+    action_dim = _env_action_dim(env_name, obs, run.get("env_kwargs") or {})
+    if action_dim != policy.action_dim:
+        raise CLIError(f"{args.checkpoint} acts in {policy.action_dim} dims; {env_name} takes {action_dim}")
     from .envs.transforms import TEMPORAL, temporal_degradation
 
     degrade = {}

@@ -461,9 +461,11 @@ def describe_part(obj, where: str = "part") -> dict:
     inner module), a ``TensorDictSequential`` (its parts in order), or a module whose class has
     ``build_kwargs()`` (its import path and constructor keyword arguments). Anything else is an
     error naming the part: give its class a ``build_kwargs()`` to save it."""
-    if type(obj) is TensorDictModule:
+    from .modules.transformer import Part
+
+    if type(obj) in (TensorDictModule, Part):
         return {"tdmodule": describe_part(obj.module, where), "in_keys": _keys(obj.in_keys),
-                "out_keys": _keys(obj.out_keys)}
+                "out_keys": _keys(obj.out_keys), "part": type(obj) is Part}
     if type(obj) is TensorDictSequential:
         return {"sequential": [describe_part(m, f"{where}[{j}]") for j, m in enumerate(obj.module)]}
     build = getattr(obj, "build_kwargs", None)
@@ -493,8 +495,11 @@ def build_part(described: dict, where: str):
     if "unrecorded" in described:
         raise ValueError(f"{where}: the policy was saved with a part it could not record ({described['unrecorded']})")
     if "tdmodule" in described:
-        return TensorDictModule(build_part(described["tdmodule"], where), in_keys=[key(k) for k in described["in_keys"]],
-                                out_keys=[key(k) for k in described["out_keys"]])
+        from .modules.transformer import Part
+
+        cls = Part if described.get("part") else TensorDictModule
+        return cls(build_part(described["tdmodule"], where), in_keys=[key(k) for k in described["in_keys"]],
+                   out_keys=[key(k) for k in described["out_keys"]])
     if "sequential" in described:
         return TensorDictSequential(*[build_part(d, where) for d in described["sequential"]])
     path = described.get("class")

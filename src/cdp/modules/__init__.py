@@ -14,6 +14,7 @@ from .transformer import (
     FiLMConditioning,
     FullCausalMask,
     Mish,
+    Part,
     VisualActionCrossAttention,
     cta_mask,
     full_causal_mask,
@@ -24,6 +25,6 @@ __all__ = [
     "StateEncoder", "ImageEncoder", "PointCloudEncoder", "frame_kind",
     "CausalTemporalAttention", "VisualActionCrossAttention", "FiLMConditioning", "ActionMLP", "CausalActionBlock",
     "CTAMask", "FullCausalMask", "cta_mask", "full_causal_mask", "CTA_KEYS", "CONDITIONING_KEYS", "MLP_KEYS",
-    "MASK_KEYS", "run_module", "CausalActionTransformer", "Mish", "DiffusionSampler", "NoiseSchedule",
+    "MASK_KEYS", "Part", "run_module", "CausalActionTransformer", "Mish", "DiffusionSampler", "NoiseSchedule",
     "initial_noise",
 ]

@@ -53,6 +53,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torch import nn
 
 __all__ = [
+    "Part",
     "cta_mask",
     "full_causal_mask",
     "CTAMask",
@@ -85,13 +86,42 @@ _BLOCK_INPUTS = {HISTORY, TARGETS, HISTORY_MASK, MASK, PAST_K, PAST_V, HISTORY_M
 _BLOCK_OUTPUTS = {HISTORY, TARGETS, K, V}
 
 
+class Part(TensorDictModule):
+    """A ``TensorDictModule`` over positional keys (lists, no keyword dispatch), as cdp builds its parts.
+
+    :func:`run_module` calls a ``Part``'s module directly while nothing would tell the difference
+    (no forward hook on it, every out_key selected), which keeps a tensordict's bookkeeping off the
+    batch-1 path; any other ``TensorDictModule``, or a ``Part`` with hooks or selected out_keys, runs
+    through tensordict's public call. Use it for parts of your own to get the same speed.
+
+    Example:
+        >>> import torch
+        >>> from cdp.modules import ActionMLP, MLP_KEYS
+        >>> mlp = Part(ActionMLP(8), *MLP_KEYS)
+        >>> run_module(mlp, {"history": torch.zeros(1, 4, 8), "targets": torch.zeros(1, 2, 8)})["targets"].shape
+        torch.Size([1, 2, 8])
+    """
+
+    def __init__(self, module, in_keys, out_keys):
+        if not isinstance(in_keys, (list, tuple)) or not isinstance(out_keys, (list, tuple)):
+            raise TypeError("Part takes in_keys and out_keys as lists (a TensorDictModule takes keyword mappings)")
+        super().__init__(module, in_keys=list(in_keys), out_keys=list(out_keys))
+
+
+def _as_called(module) -> bool:
+    """Whether calling ``module``'s parts directly is what its public call would do."""
+    hooked = bool(module._forward_hooks or module._forward_pre_hooks)   # torch's hook registries
+    return not hooked and list(module.out_keys) == list(getattr(module, "out_keys_source", module.out_keys))
+
+
 def run_module(module: TensorDictModuleBase, env: dict) -> dict:
     """Run a TensorDictModule (or a TensorDictSequential of them) on a dict of tensors, in place.
 
-    What ``module(TensorDict(env, []))`` does, without building a
-    TensorDict: at batch 1 a tensordict's bookkeeping costs as much as a
-    small layer, and ``torch.compile`` traces a dict away. Any other
-    ``TensorDictModuleBase`` runs on a TensorDict made from ``env``.
+    What ``module(TensorDict(env, []))`` does: a :class:`Part` (and a sequential of them) without
+    hooks or selected out_keys is called directly, since at batch 1 a tensordict's bookkeeping
+    costs as much as a small layer and ``torch.compile`` traces a dict away; everything else goes
+    through tensordict's public call, so hooks, ``selected_out_keys`` and dispatch behave as a
+    TorchRL user expects.
 
     Example:
         >>> import torch
@@ -100,33 +130,27 @@ def run_module(module: TensorDictModuleBase, env: dict) -> dict:
         >>> run_module(double, {"x": torch.ones(2)})["y"]
         tensor([2., 2.])
     """
-    if isinstance(module, TensorDictSequential):
-        for part in module._modules["module"]._modules.values():  # a ModuleDict or ModuleList
+    if isinstance(module, TensorDictSequential) and type(module) in (TensorDictSequential, CausalActionBlock) \
+            and _as_called(module):
+        parts = module.module
+        for part in (parts.values() if isinstance(parts, nn.ModuleDict) else parts):
             run_module(part, env)
         return env
-    if type(module) is TensorDictModule:
-        fn = module._modules.get("module")  # an nn.Module, read without nn.Module.__getattr__
-        if fn is None:
-            fn = module.module  # a plain callable
+    if type(module) is Part and _as_called(module):
         try:
-            if module._kwargs is not None:
-                out = fn(**{kw: env[k] for kw, k in zip(module._kwargs, module.in_keys)})
-            else:
-                out = fn(*[env[k] for k in module.in_keys])
+            out = module.module(*[env[k] for k in module.in_keys])
         except KeyError as err:
             missing = [k for k in module.in_keys if k not in env]
             if not missing:
                 raise
-            raise KeyError(f"{type(fn).__name__} reads {missing}, which no earlier part wrote "
+            raise KeyError(f"{type(module.module).__name__} reads {missing}, which no earlier part wrote "
                            f"(available: {sorted(map(str, env))})") from err
-        if isinstance(out, tuple):
-            for key, value in zip(module.out_keys, out):
-                env[key] = value
-        else:
-            env[module.out_keys[0]] = out
+        for key, value in zip(module.out_keys, out if isinstance(out, tuple) else (out,)):
+            env[key] = value
         return env
     td = module(TensorDict(env, batch_size=[]))
-    env.update({k: td.get(k) for k in module.out_keys})
+    for key in module.out_keys:
+        env[key] = td.get(key)
     return env
 
 
@@ -538,9 +562,9 @@ class CausalActionBlock(TensorDictSequential):
         D, H, p = config.d_model, config.n_heads, config.dropout
         conditioning = (VisualActionCrossAttention(D, H, p) if config.conditioning == "vaca"
                         else FiLMConditioning(D, p))
-        return cls(TensorDictModule(CausalTemporalAttention(D, H, p), *CTA_KEYS),
-                   TensorDictModule(conditioning, *CONDITIONING_KEYS),
-                   TensorDictModule(ActionMLP(D, config.mlp_ratio, p), *MLP_KEYS))
+        return cls(Part(CausalTemporalAttention(D, H, p), *CTA_KEYS),
+                   Part(conditioning, *CONDITIONING_KEYS),
+                   Part(ActionMLP(D, config.mlp_ratio, p), *MLP_KEYS))
 
 
 class SinusoidalEmbedding(nn.Module):
@@ -624,7 +648,7 @@ class CausalActionTransformer(nn.Module):
                              f"{config.n_layers} (the cache holds one K/V per layer)")
         if mask is None:
             module = CTAMask(config.chunk) if config.temporal_mask == "cta" else FullCausalMask()
-            mask = TensorDictModule(module, *MASK_KEYS)
+            mask = Part(module, *MASK_KEYS)
         self.mask = mask
         self.blocks = nn.ModuleList(blocks)
 
