@@ -94,4 +94,4 @@ def test_training_from_a_small_local_adroit_dataset(tmp_path, monkeypatch, capsy
     capsys.readouterr()
     assert cli(["eval", "--checkpoint", str(tmp_path / "run" / "checkpoint.pt"), "--episodes", "1", "--max-steps", "5",
                 "--quiet", "--json", str(tmp_path / "e.json")]) == 0
-    assert "| adroit/hammer | state | 0.0 | 1 |" in capsys.readouterr().out
+    assert "| adroit/hammer | state | 0.0 | none | 1 |" in capsys.readouterr().out

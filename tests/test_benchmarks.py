@@ -225,3 +225,83 @@ def test_paper_table_report_pairs_seeds_and_averages_the_noise_curves(tmp_path, 
     assert "reach: DP3 halves first at std 0.02 (40 -> 16 %); CDP3 there: 40 -> 36 % (90% kept): goal met" in text
     assert "18 of 24 runs done" in text
     assert (tmp_path / "study_noise.png").stat().st_size > 1000
+
+
+def test_history_study_quick_mode_runs_resumes_and_reports(tmp_path):
+    """Both methods under every temporal degradation, the diagnostic on CDP only, the budget curve; a rerun
+    retrains nothing and the dry run finds nothing left."""
+    import json
+
+    record = BENCH / "results" / "history_study_quick_runs.json"
+    record.unlink(missing_ok=True)
+    cmd = [sys.executable, "history_study.py", "degraded", "--quick", "--work", str(tmp_path / "history_study")]
+    proc = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = json.loads(record.read_text())
+    assert sorted(runs) == ["degraded/metaworld/reach/cdp/seed0/steps4", "degraded/metaworld/reach/dp/seed0/steps4"]
+    for r in runs.values():
+        assert {n: sorted(v) for n, v in r["degraded"].items()} == {
+            "frozen": ["0.05,10", "0.1,10", "0.2,10"], "dropped": ["0.25", "0.5", "0.75"], "latency": ["2", "4", "8"],
+            "blackout": ["10,zeros", "20,zeros", "40,zeros"]}
+        assert all(e["episodes"] == 1 for levels in r["degraded"].values() for e in levels.values())
+        assert r["demos"] == 1 and r["distinct_start_states"] == 1
+    assert "diagnostic" in runs["degraded/metaworld/reach/cdp/seed0/steps4"]
+    assert "diagnostic" not in runs["degraded/metaworld/reach/dp/seed0/steps4"]  # DP has no history to swap
+    assert set(runs["degraded/metaworld/reach/cdp/seed0/steps4"]["diagnostic"]["loss_gap"]) == {
+        "other episode", "zeroed", "shifted"}
+    table = (BENCH / "results" / "history_study_quick.md").read_text()
+    assert "## Success under temporal degradations" in table and "## History use of the CDP checkpoints" in table
+    assert "| reach | latency | 8 | 1 |" in table, table
+    assert (BENCH / "results" / "history_study_quick.png").stat().st_size > 1000
+    again = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "clean" not in again.stdout.split("# Where")[0]  # nothing rerun
+    assert json.loads(record.read_text()) == runs
+    left = subprocess.run([*cmd, "--dry-run"], cwd=BENCH, capture_output=True, text=True, timeout=300)
+    assert left.returncode == 0 and "degraded: 0 of 2 runs left" in left.stdout, left.stdout + left.stderr[-2000:]
+    budget = subprocess.run([sys.executable, "history_study.py", "budget", "--quick", "--work",
+                             str(tmp_path / "history_study")], cwd=BENCH, capture_output=True, text=True, timeout=900)
+    assert budget.returncode == 0, budget.stderr[-3000:]
+    runs = json.loads(record.read_text())
+    assert sorted(k for k in runs if k.startswith("budget/")) == [
+        "budget/metaworld/reach/cdp/seed0/steps2", "budget/metaworld/reach/cdp/seed0/steps4",
+        "budget/metaworld/reach/dp/seed0/steps2", "budget/metaworld/reach/dp/seed0/steps4"]
+    assert "## Budget curve (reach, state)" in (BENCH / "results" / "history_study_quick.md").read_text()
+    assert (BENCH / "results" / "history_study_quick_budget.png").stat().st_size > 1000
+
+
+def test_history_study_report_pairs_seeds_and_names_the_surviving_degradation(tmp_path, monkeypatch):
+    """A lead beyond t's 95 % under one degradation survives and is named; a clean difference inside its spread
+    does not; the plan and its cost cover both suites."""
+    from argparse import Namespace
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    import history_study as hs
+
+    monkeypatch.setattr(hs, "RESULTS", tmp_path)
+    runs = {}
+    for seed, (c_clean, d_clean) in enumerate(((0.9, 0.8), (0.7, 0.9), (0.8, 0.8))):  # clean: +0 +- 12
+        for kind, clean in (("cdp", c_clean), ("dp", d_clean)):
+            degraded = {n: {lv: {"success": clean, "episodes": 20, "seconds": 10.0} for lv in levels}
+                        for n, levels in hs.LEVELS.items()}
+            # latency 4: CDP keeps 0.6 (+ seed), DP falls to 0.2 (+ seed): +40 +- 0, survives
+            degraded["latency"]["4"]["success"] = (0.6 if kind == "cdp" else 0.2) + 0.05 * seed
+            runs[hs.run_key("degraded", "metaworld", "reach", kind, seed, 800)] = {
+                "study": "degraded", "suite": "metaworld", "task": "reach", "kind": kind, "seed": seed, "steps": 800,
+                "train_seconds": 100 if kind == "cdp" else 50, "demos": 10, "distinct_start_states": 10,
+                "clean": {"success": clean, "episodes": 20, "seconds": 10.0}, "degraded": degraded}
+    args = Namespace(command="degraded", suite="metaworld", tasks=["reach", "disassemble"], seeds=[0, 1, 2],
+                     steps=800, episodes=20, quick=False, rf_work=None, budgets=[800])
+    text = hs.report(runs, args, "study")
+    assert "| reach | clean | - | 3 | 80 ± 10 | 83 ± 6 | -3.3 ± 8.8 | within the spread (CDP ahead in 1 of 3) |" in text, text
+    assert "| reach | latency | 4 | 3 | 65 ± 5 | 25 ± 5 | **+40.0 ± 0.0** | CDP ahead (CDP ahead in 3 of 3) |" in text
+    assert "Goal (CDP's lead survives at 95 % under at least one degradation on some task): met (reach latency 4)." \
+        in text
+    assert "reach seed 0: 10 / 10" in text
+    assert "6 planned runs not made yet" in text  # disassemble's, at the recorded costs
+    assert (tmp_path / "study.png").stat().st_size > 1000
+    # The runs left cost the recorded seconds a step and an episode: 3 seeds x (CDP 100 s + DP 50 s) + 6 x 13 x 20
+    # episodes x 0.5 s.
+    todo = [q for q in hs.plan(args) if hs.run_key(*q) not in runs]
+    assert len(todo) == 6 and abs(hs.estimate(todo, runs, args) * 3600 - (3 * 150 + 6 * 13 * 20 * 0.5)) < 1e-6
+    rf = hs.plan(Namespace(**{**vars(args), "suite": "robofactory"}))
+    assert sorted({(q[2], q[5]) for q in rf}) == [("lift-barrier", 1500)] and len(rf) == 6

@@ -116,3 +116,13 @@ def test_parts_run_as_tensordict_modules_hooks_fire_and_selected_keys_hold():
     assert env["history"] is history                            # not selected: not written
     with pytest.raises(TypeError, match="lists"):
         Part(ActionMLP(16), {"history": "history"}, ["history"])
+
+
+def test_saving_a_policy_leaves_the_random_state_alone(tmp_path):
+    """payload() compares the parts with a reference block it builds: that must not draw from torch's RNG,
+    or a run resumed from its checkpoint would take other dropout masks than the uninterrupted one."""
+    policy = composed()
+    torch.manual_seed(7)
+    before = torch.get_rng_state()
+    policy.save(tmp_path / "p.pt")
+    assert torch.equal(torch.get_rng_state(), before)

@@ -148,7 +148,7 @@ def test_a_simulator_added_in_one_file_runs_collect_train_eval(tmp_path):
 
     assert read_checkpoint(tmp_path / "r" / "checkpoint.pt")["run"]["eval_max_steps"] == 80
     shown = cdp("eval", "--checkpoint", str(tmp_path / "r" / "checkpoint.pt"), "--episodes", "1", "--quiet")
-    assert "| dexart/laptop | point_cloud | 0.0 | 1 |" in shown
+    assert "| dexart/laptop | point_cloud | 0.0 | none | 1 |" in shown
     # Without the plugin the env is unknown, and the message lists what is known.
     env.pop("CDP_ENV_PLUGINS")
     proc = subprocess.run([sys.executable, "-m", "cdp.cli", "collect", "--env", "dexart/laptop", "--out",

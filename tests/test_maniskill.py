@@ -128,7 +128,7 @@ def test_collect_train_eval_on_lift_barrier_through_the_cli(tmp_path, capsys):
                 "--quiet", "--set", *TINY]) == 0
     assert cli(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--episodes", "1", "--max-steps", "6",
                 "--quiet", "--json", str(tmp_path / "e.json")]) == 0
-    assert "| robofactory/lift-barrier | point_cloud | 0.0 | 1 |" in capsys.readouterr().out
+    assert "| robofactory/lift-barrier | point_cloud | 0.0 | none | 1 |" in capsys.readouterr().out
 
 
 def test_missing_vulkan_is_one_line_naming_the_fix(tmp_path):

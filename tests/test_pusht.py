@@ -64,7 +64,7 @@ def test_collect_train_eval_on_pusht_through_the_cli(tmp_path, capsys):
                 "--set", *TINY]) == 0
     assert cli(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--episodes", "1", "--max-steps", "5", "--quiet",
                 "--json", str(tmp_path / "e.json")]) == 0
-    assert "| pusht/push-t | keypoints | 0.0 | 1 |" in capsys.readouterr().out
+    assert "| pusht/push-t | keypoints | 0.0 | none | 1 |" in capsys.readouterr().out
     import json
 
     result = json.loads((tmp_path / "e.json").read_text())["results"][0]

@@ -33,7 +33,7 @@ def test_collect_train_checkpoint_eval_through_the_cli(reach_data, tmp_path, cap
     assert [r["noise"] for r in report["results"]] == [0.0, 0.1]
     assert all(r["episodes"] == 2 and 0 <= r["success_rate"] <= 1 for r in report["results"])
     printed = capsys.readouterr().out
-    assert "| metaworld/reach | state | 0.1 | 2 |" in printed
+    assert "| metaworld/reach | state | 0.1 | none | 2 |" in printed
     # The DP baseline is the same code path with history 0 (env and obs taken from the dataset).
     assert cli(["train", "--data", str(reach_data), "--out", str(tmp_path / "dp"),
                 "--policy", "dp", "--steps", "2", "--eval-episodes", "0", "--quiet", "--set", *TINY]) == 0

@@ -328,7 +328,8 @@ class CausalDiffusionPolicy(TensorDictSequential):
         """``{"blocks.<i>.<part>": description}`` for every block part that is not the config's own."""
         from .modules.transformer import CausalActionBlock
 
-        default = CausalActionBlock.from_config(self.config)
+        with torch.random.fork_rng(devices=[]):  # building the reference block must not move a run's RNG
+            default = CausalActionBlock.from_config(self.config)
         out = {}
         for i, block in enumerate(self.sampler.transformer.blocks):
             if not isinstance(block, CausalActionBlock):

@@ -318,6 +318,9 @@ class Trainer:
 
     # -- checkpoints -----------------------------------------------------------
     def state(self) -> dict:
+        # The RNG states first: nothing below may move them, but a resumed run must start where this one stands.
+        rng = {"torch": torch.get_rng_state(), "window": self.window_gen.get_state(),
+               "noise": self.noise_gen.get_state().cpu()}
         return {
             "format": TRAIN_FORMAT,
             "policy": self.ema.model.payload(),  # what evaluation and `CausalDiffusionPolicy.load` use
@@ -325,8 +328,7 @@ class Trainer:
             "ema_step": self.ema.step,
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
-            "rng": {"torch": torch.get_rng_state(), "window": self.window_gen.get_state(),
-                    "noise": self.noise_gen.get_state().cpu()},
+            "rng": rng,
             "step": self.step,
             "train_config": self.config.to_dict(),
             "run": self.run_info,

@@ -11,12 +11,12 @@ from typing import Callable
 
 from torchrl.envs import Compose, EnvBase, GymWrapper, InitTracker, StepCounter, TransformedEnv
 
-from .transforms import (DropPoints, FrameStack, GaussianNoise, LowerResolution, OccludePoints, RenderFrames,
-                         SubsamplePoints)
+from .transforms import (Blackout, DropPoints, DroppedFrames, FrameStack, FrozenSensor, GaussianNoise, LowerResolution,
+                         ObservationLatency, OccludePoints, RenderFrames, SubsamplePoints, temporal_degradation)
 
 __all__ = ["make_env", "register_env", "list_envs", "default_max_steps", "eval_max_steps", "policy_observation_shapes", "FrameStack",
            "GaussianNoise", "SubsamplePoints", "DropPoints", "OccludePoints", "LowerResolution", "make_expert",
-           "RenderFrames"]
+           "RenderFrames", "FrozenSensor", "DroppedFrames", "ObservationLatency", "Blackout", "temporal_degradation"]
 
 # name prefix -> (factory(task, obs=, seed=, terminate_on_success=, **kw) -> gymnasium or TorchRL env,
 #                 tasks, expert factory)
