@@ -1,14 +1,15 @@
-"""The TensorDictModule blocks against the plain-module blocks they replaced, timed in one process.
+"""The composed blocks against a reference commit of this repository, timed in one process.
 
-    python benchmarks/composition.py [--ref 3208d9c] [--quick]
+    python benchmarks/composition.py [--ref 3208d9c] [--quick]          # TensorDictModule blocks vs plain modules
+    python benchmarks/composition.py --ref da9dcee --name composition_parts --label "..."   # the Part fast path
 
 ``--ref`` is a git commit of this repository whose ``src/cdp`` is imported beside the working
 tree's (as ``cdp_ref``); both build the same model, and their calls are timed in alternating
 rounds, so the machine's drift (this VM's speed moves 20-50 % within an hour) hits both alike.
 Rows: one AR step at batch 1 (the latency table's settings: CDP cached and DP, float32 and
 bfloat16 weights, eager and ``optimize_for_inference``), the cached and uncached AR step at
-batch 16, and a training step (loss, backward) at batch 16. Writes results/composition.md and
-composition.png.
+batch 16, and a training step (loss, backward) at batch 16. Writes results/<name>.md and
+<name>.png (default: composition).
 """
 from __future__ import annotations
 
@@ -104,6 +105,10 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--ref", default="3208d9c", help="the commit to compare against (default: the last with "
                                                     "plain-module blocks)")
+    p.add_argument("--label", default="plain `nn.Module` blocks; new: this tree (blocks as TensorDictSequentials of "
+                   "CTA / conditioning / MLP TensorDictModules, run through `run_module`)",
+                   help="what the reference is and what changed, for the table's header")
+    p.add_argument("--name", default="composition", help="results/<name>.md and .png")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--rounds", type=int, default=12)
     args = p.parse_args()
@@ -130,9 +135,8 @@ def main():
         print(rows[-1], flush=True)
     old, new = train_call(ref, 16, size), train_call(cdp, 16, size)
     rows.append(("training step (loss + backward), float32, batch 16", *interleaved(old, new, rounds, max(2, iters // 4))))
-    lines = ["# TensorDictModule blocks against plain-module blocks (same process, alternating rounds)\n", header(),
-             f"- reference: commit `{args.ref}` (plain `nn.Module` blocks); new: this tree (blocks as "
-             "TensorDictSequentials of CTA / conditioning / MLP TensorDictModules, run through `run_module`)\n",
+    lines = ["# The composed blocks against a reference commit (same process, alternating rounds)\n", header(),
+             f"- reference: commit `{args.ref}` ({args.label})\n",
              f"- width {size['d_model']}, {size['n_layers']} layers, 4 heads, 8 + 4 targets, 10 DDIM steps; "
              f"median ms of {rounds} alternating rounds of {iters} calls (batch 16 and training: fewer calls)\n",
              "| setting | reference ms (median / min) | new ms (median / min) | new / reference (median / min) |",
@@ -154,7 +158,7 @@ def main():
     ax.tick_params(axis="y", labelsize=7)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    name = "composition_quick" if args.quick else "composition"
+    name = f"{args.name}_quick" if args.quick else args.name
     RESULTS.mkdir(parents=True, exist_ok=True)
     fig.savefig(RESULTS / f"{name}.png", dpi=120)
     lines.append(f"\n![{name}]({name}.png)\n")
