@@ -24,8 +24,9 @@ evaluates Table 1's checkpoint where it is still on disk (robofactory.py's run f
 trains it again with those settings. The budget curve trains a separate run per budget (each with
 its own cosine schedule), so a point is what that budget gives, not a checkpoint of a longer run.
 
-Every finished run is written to ``results/history_study_runs.json`` at once (atomically), so an
-interrupted command continues where it stopped. Writes ``results/history_study.md``,
+Every finished run is written to ``results/history_study_runs.json`` at once (atomically), and a run's
+evaluations are kept as they end (in the work folder's ``partial/``), so an interrupted command continues
+where it stopped: a trained run's checkpoint is loaded again, not retrained, and its evaluations done are kept. Writes ``results/history_study.md``,
 ``history_study.png`` and ``history_study_budget.png``.
 """
 from __future__ import annotations
@@ -127,8 +128,19 @@ def _evaluate(policy, suite, task, seed, args, degrade=None) -> dict:
     return {"success": r["success_rate"], "episodes": r["episodes"], "seconds": round(time.time() - t0, 1)}
 
 
+def _finished(run_dir: Path, steps: int):
+    """The EMA policy of a run in ``run_dir`` that trained all ``steps``, or None."""
+    from cdp import CausalDiffusionPolicy
+    from cdp.policy import read_checkpoint
+
+    ckpt = run_dir / "checkpoint.pt"
+    if ckpt.exists() and read_checkpoint(ckpt).get("step") == steps:
+        return CausalDiffusionPolicy.load(ckpt)
+    return None
+
+
 def _train(suite, task, kind, seed, steps, args):
-    """(policy, training seconds, dataset, where it came from) for one run."""
+    """(policy, training seconds or None where a finished checkpoint was loaded, dataset, where it came from)."""
     from cdp.cli import _build_policy
     from cdp.train import Trainer, TrainConfig
 
@@ -137,14 +149,9 @@ def _train(suite, task, kind, seed, steps, args):
 
         rf = robofactory_args(args)
         ds = robofactory.dataset("lift-barrier", "point_cloud", robofactory.TABLE_POINTS, seed, rf)
-        run_dir = _table_run_dir(rf, kind, seed)
-        ckpt = run_dir / "checkpoint.pt"
-        if ckpt.exists():
-            from cdp import CausalDiffusionPolicy
-            from cdp.policy import read_checkpoint
-
-            if read_checkpoint(ckpt).get("step") == rf.steps:  # a finished run (its EMA weights are loaded)
-                return CausalDiffusionPolicy.load(ckpt), 0.0, ds, f"Table 1's checkpoint ({ckpt})"
+        table = _finished(_table_run_dir(rf, kind, seed), rf.steps)
+        if table is not None:
+            return table, None, ds, f"Table 1's checkpoint ({_table_run_dir(rf, kind, seed)})"
         model = robofactory.model_config(kind, rf)
         tcfg = dict(steps=rf.steps, batch_size=rf.batch_size, lr=rf.lr)
         source = "trained again with Table 1's recorded settings"
@@ -152,12 +159,15 @@ def _train(suite, task, kind, seed, steps, args):
         ds = metaworld_data(task, seed, args)
         model = metaworld_model(kind)
         tcfg = dict(steps=steps, batch_size=args.batch_size, lr=args.lr)
-        run_dir = args.work / "runs" / f"{task}-{kind}-seed{seed}-steps{steps}"
         source = "trained here"
+    run_dir = args.work / "runs" / f"{task}-{kind}-seed{seed}-steps{tcfg['steps']}"
+    done = _finished(run_dir, tcfg["steps"])  # trained before an interruption cut its evaluations short
+    if done is not None:
+        return done, None, ds, source
     policy = _build_policy(ds, model, kind, seed=seed)
     config = TrainConfig(**tcfg, warmup_steps=min(200, tcfg["steps"] // 10), ema_max=0.999, seed=seed,
                          checkpoint_every=tcfg["steps"], log_every=100)
-    trainer = Trainer(policy, ds, config, run_dir, progress=False, overwrite=True)  # an unrecorded run starts again
+    trainer = Trainer(policy, ds, config, run_dir, progress=False, overwrite=True)  # an unfinished run starts again
     t0 = time.time()
     trainer.fit()
     trainer.save()
@@ -178,16 +188,39 @@ def _diagnose(policy, suite, task, seed, args) -> dict:
     return {k: r[k] for k in ("loss", "loss_gap", "action_change", "windows", "shift") if k in r}
 
 
+def partial_path(key: str, args) -> Path:
+    """Where a run's evaluations so far are kept until the run is recorded (in the work folder)."""
+    return args.work / "partial" / (key.replace("/", "_") + ".json")
+
+
 def run_one(study, suite, task, kind, seed, steps, args) -> dict:
+    """One run; each evaluation is kept in its partial file as it ends, so an interrupted run resumes from its
+    finished checkpoint and its evaluations so far."""
+    part = partial_path(run_key(study, suite, task, kind, seed, steps), args)
+    out = json.loads(part.read_text()) if part.exists() else {}
     policy, train_s, ds, source = _train(suite, task, kind, seed, steps, args)
-    out = {"study": study, "suite": suite, "task": task, "kind": kind, "seed": seed, "steps": steps,
-           "source": source, "train_seconds": round(train_s), "demos": ds.n_episodes, "frames": len(ds),
-           "distinct_start_states": ds.meta.get("distinct_start_states"), "episodes": args.episodes}
-    out["clean"] = _evaluate(policy, suite, task, seed, args)
+    if not out:
+        out = {"study": study, "suite": suite, "task": task, "kind": kind, "seed": seed, "steps": steps,
+               "source": source, "train_seconds": round(train_s or 0), "demos": ds.n_episodes, "frames": len(ds),
+               "distinct_start_states": ds.meta.get("distinct_start_states"), "episodes": args.episodes}
+
+    def keep():
+        part.parent.mkdir(parents=True, exist_ok=True)
+        tmp = part.with_name(part.name + ".tmp")
+        tmp.write_text(json.dumps(out, indent=1))
+        tmp.replace(part)
+
+    if "clean" not in out:
+        out["clean"] = _evaluate(policy, suite, task, seed, args)
+        keep()
     if study == "degraded":
-        out["degraded"] = {name: {level: _evaluate(policy, suite, task, seed, args, {name: level})
-                                  for level in LEVELS[name]} for name in LEVELS}
-        if kind == "cdp":
+        degraded = out.setdefault("degraded", {})
+        for name, levels in LEVELS.items():
+            for level in levels:
+                if level not in degraded.setdefault(name, {}):
+                    degraded[name][level] = _evaluate(policy, suite, task, seed, args, {name: level})
+                    keep()
+        if kind == "cdp" and "diagnostic" not in out:
             out["diagnostic"] = _diagnose(policy, suite, task, seed, args)
     return out
 
@@ -197,15 +230,27 @@ def run_one(study, suite, task, kind, seed, steps, args) -> dict:
 
 def plan(args) -> list[tuple]:
     """(study, suite, task, kind, seed, steps) of every run the command asks for."""
-    out = []
-    for seed in args.seeds:
-        if args.command == "degraded":
-            tasks = ["lift-barrier"] if args.suite == "robofactory" else args.tasks
-            steps = robofactory_args(args).steps if args.suite == "robofactory" else args.steps
-            out += [("degraded", args.suite, task, kind, seed, steps) for task in tasks for kind in ("cdp", "dp")]
-        elif args.command == "budget":
-            out += [("budget", "metaworld", BUDGET_TASK, kind, seed, b) for b in args.budgets for kind in ("cdp", "dp")]
-    return out
+    if args.command == "degraded":
+        tasks = ["lift-barrier"] if args.suite == "robofactory" else args.tasks
+        steps = robofactory_args(args).steps if args.suite == "robofactory" else args.steps
+        return [("degraded", args.suite, task, kind, seed, steps) for seed in args.seeds for task in tasks
+                for kind in ("cdp", "dp")]
+    if args.command == "budget":  # budget by budget, so an interrupted curve has all seeds of its first budgets
+        return [("budget", "metaworld", BUDGET_TASK, kind, seed, b) for b in args.budgets for seed in args.seeds
+                for kind in ("cdp", "dp")]
+    return []
+
+
+def same_run(runs, study, suite, task, kind, seed, steps, args):
+    """The degraded study's run that a budget run would repeat exactly (same task, method, seed, steps and
+    evaluation), so its clean score is the budget point; None if there is none."""
+    if study != "budget" or steps != args.steps or args.quick:
+        return None
+    r = runs.get(run_key("degraded", suite, task, kind, seed, steps))
+    if r is None or r.get("episodes") != args.episodes:
+        return None
+    return {k: v for k, v in r.items() if k not in ("degraded", "diagnostic")} | {
+        "study": "budget", "source": f"the degraded study's run {run_key('degraded', suite, task, kind, seed, steps)}"}
 
 
 def estimate(todo, runs, args) -> float:
@@ -429,12 +474,14 @@ def main():
     runs = json.loads(record.read_text()) if record.exists() else {}
     todo = [q for q in plan(args) if run_key(*q) not in runs]
     if args.dry_run:
+        todo = [q for q in todo if not same_run(runs, *q, args)]  # those cost nothing
         print(f"{args.command}: {len(todo)} of {len(plan(args))} runs left, about {estimate(todo, runs, args):.1f} h "
               "here (from the recorded runs' costs)")
         return
     for q in todo:
-        runs[run_key(*q)] = run_one(*q, args)
+        runs[run_key(*q)] = same_run(runs, *q, args) or run_one(*q, args)
         write_record(record, runs)
+        partial_path(run_key(*q), args).unlink(missing_ok=True)  # recorded: its partial file is done with
         r = runs[run_key(*q)]
         print(run_key(*q), f"clean {r['clean']['success']:.2f}", flush=True)
     report(runs, args, name)

@@ -258,6 +258,27 @@ def test_history_study_quick_mode_runs_resumes_and_reports(tmp_path):
     assert json.loads(record.read_text()) == runs
     left = subprocess.run([*cmd, "--dry-run"], cwd=BENCH, capture_output=True, text=True, timeout=300)
     assert left.returncode == 0 and "degraded: 0 of 2 runs left" in left.stdout, left.stdout + left.stderr[-2000:]
+    # Cut off after training and part of CDP's evaluations: the checkpoints are loaded, not trained again, the
+    # evaluations kept are not redone, and the rest equal the first run's (one evaluation seed, one evaluation).
+    work = tmp_path / "history_study_quick"
+    ckpts = {k: work / "runs" / f"reach-{k}-seed0-steps4" / "checkpoint.pt" for k in ("cdp", "dp")}
+    mtimes = {k: p.stat().st_mtime_ns for k, p in ckpts.items()}
+    key = "degraded/metaworld/reach/cdp/seed0/steps4"
+    kept = {**runs[key], "clean": {**runs[key]["clean"], "seconds": -1.0},
+            "degraded": {"frozen": runs[key]["degraded"]["frozen"]}}
+    del kept["diagnostic"]
+    part = work / "partial" / (key.replace("/", "_") + ".json")
+    part.parent.mkdir(parents=True, exist_ok=True)
+    part.write_text(json.dumps(kept))
+    record.unlink()
+    resumed = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=900)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    again_runs = json.loads(record.read_text())
+    assert again_runs[key]["clean"]["seconds"] == -1.0 and not part.exists()
+    successes = lambda r: {n: {lv: e["success"] for lv, e in v.items()} for n, v in r["degraded"].items()}  # noqa: E731
+    assert all(successes(again_runs[k]) == successes(runs[k]) for k in runs)
+    assert again_runs[key]["diagnostic"] == runs[key]["diagnostic"]
+    assert {k: p.stat().st_mtime_ns for k, p in ckpts.items()} == mtimes
     budget = subprocess.run([sys.executable, "history_study.py", "budget", "--quick", "--work",
                              str(tmp_path / "history_study")], cwd=BENCH, capture_output=True, text=True, timeout=900)
     assert budget.returncode == 0, budget.stderr[-3000:]

@@ -296,3 +296,22 @@ def test_evaluate_in_parallel_envs_runs_each_envs_share_of_episodes(small_config
     assert r["episodes"] == 1
     with pytest.raises(ValueError, match="degrade point clouds"):
         evaluate(policy, "metaworld/reach", "state", episodes=1, max_steps=5, dropout=0.5)
+
+
+def test_one_evaluation_seed_is_one_evaluation_and_leaves_the_global_rng_alone(small_config):
+    """The policy's sampling noise is seeded with the episodes: the same seed twice gives the same returns
+    whatever torch's RNG held, another seed other ones, and torch's RNG is as it was."""
+    from cdp.envs import make_env
+    from cdp.evaluate import evaluate
+
+    env = make_env("metaworld/reach", obs="state")
+    policy = CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, small_config, seed=0)
+    env.close()
+    torch.manual_seed(1)
+    before = torch.get_rng_state()
+    a = evaluate(policy, "metaworld/reach", "state", episodes=2, max_steps=10, seed=5)
+    assert torch.equal(torch.get_rng_state(), before)
+    torch.manual_seed(2)
+    b = evaluate(policy, "metaworld/reach", "state", episodes=2, max_steps=10, seed=5)
+    c = evaluate(policy, "metaworld/reach", "state", episodes=2, max_steps=10, seed=6)
+    assert a["mean_return"] == b["mean_return"] and a["mean_return"] != c["mean_return"]

@@ -68,6 +68,8 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     ``degrade`` adds temporal degradations, ``{name: value}`` as ``cdp eval --degrade`` takes them
     (``{"latency": "3", "frozen": "0.05,10"}``, see :data:`cdp.envs.transforms.TEMPORAL`), to every
     observation key, seeded from ``seed``; each env gets its own seed.
+    ``seed`` seeds the envs, the degradations and the policy's sampling noise, so one seed is one
+    evaluation; torch's global RNG is left as it was (an evaluation mid-training moves no run's RNG).
     ``video_episodes`` renders the first episodes of the first env from the simulator's camera,
     whatever the policy observes, into ``out["videos"]`` (``(T, 3, H, W)`` uint8 each).
     """
@@ -115,40 +117,45 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     policy.eval()
     actor = CDPActor(policy, use_cache=use_cache)
     quota = math.ceil(episodes / n_envs)
-    collector = Collector(env, actor, frames_per_batch=max_steps * n_envs, total_frames=-1,
-                          auto_register_policy_transforms=True, postproc=exclude_state)
-    running = [{"return": 0.0, "length": 0, "success": False, "max_reward": -math.inf} for _ in range(n_envs)]
-    done_eps = [[] for _ in range(n_envs)]
-    frames = []
-    bar = tqdm(total=quota * n_envs, desc=f"eval {env_name}", unit="ep", disable=not progress)
-    try:
-        for data in collector:
-            data = data.reshape(n_envs, -1)
-            reward = data.get(("next", "reward")).reshape(n_envs, -1)
-            success = data.get(("next", "success")).reshape(n_envs, -1)
-            done = data.get(("next", "done")).reshape(n_envs, -1)
-            if return_frames and "pixels" in data.keys() and len(frames) < max_steps:
-                frames.append(data.get("pixels")[0, :, -1])
-            for i in range(n_envs):
-                for t in range(reward.shape[1]):
-                    r = running[i]
-                    r["return"] += float(reward[i, t])
-                    r["max_reward"] = max(r["max_reward"], float(reward[i, t]))
-                    r["length"] += 1
-                    r["success"] |= bool(success[i, t])
-                    if done[i, t]:
-                        if len(done_eps[i]) < quota:
-                            done_eps[i].append(dict(r))
-                            bar.update(1)
-                        running[i] = {"return": 0.0, "length": 0, "success": False, "max_reward": -math.inf}
-            if all(len(d) >= quota for d in done_eps):
-                break
-    finally:
-        collector.shutdown()  # may close the env already (a ParallelEnv), which closing twice would refuse
-        bar.close()
-        if not getattr(env, "is_closed", False):
-            env.close()
-        policy.train(was_training)
+    # The policy's sampling noise comes from torch's RNG: seeded here, so one seed is one evaluation (the same
+    # episodes and the same noise), and restored after, so an evaluation mid-training leaves the run's RNG alone.
+    device = next(policy.parameters()).device
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(seed)
+        collector = Collector(env, actor, frames_per_batch=max_steps * n_envs, total_frames=-1,
+                              auto_register_policy_transforms=True, postproc=exclude_state)
+        running = [{"return": 0.0, "length": 0, "success": False, "max_reward": -math.inf} for _ in range(n_envs)]
+        done_eps = [[] for _ in range(n_envs)]
+        frames = []
+        bar = tqdm(total=quota * n_envs, desc=f"eval {env_name}", unit="ep", disable=not progress)
+        try:
+            for data in collector:
+                data = data.reshape(n_envs, -1)
+                reward = data.get(("next", "reward")).reshape(n_envs, -1)
+                success = data.get(("next", "success")).reshape(n_envs, -1)
+                done = data.get(("next", "done")).reshape(n_envs, -1)
+                if return_frames and "pixels" in data.keys() and len(frames) < max_steps:
+                    frames.append(data.get("pixels")[0, :, -1])
+                for i in range(n_envs):
+                    for t in range(reward.shape[1]):
+                        r = running[i]
+                        r["return"] += float(reward[i, t])
+                        r["max_reward"] = max(r["max_reward"], float(reward[i, t]))
+                        r["length"] += 1
+                        r["success"] |= bool(success[i, t])
+                        if done[i, t]:
+                            if len(done_eps[i]) < quota:
+                                done_eps[i].append(dict(r))
+                                bar.update(1)
+                            running[i] = {"return": 0.0, "length": 0, "success": False, "max_reward": -math.inf}
+                if all(len(d) >= quota for d in done_eps):
+                    break
+        finally:
+            collector.shutdown()  # may close the env already (a ParallelEnv), which closing twice would refuse
+            bar.close()
+            if not getattr(env, "is_closed", False):
+                env.close()
+            policy.train(was_training)
     eps = [e for d in done_eps for e in d][:episodes] if n_envs == 1 else [e for d in done_eps for e in d]
     out = {
         "episodes": len(eps),
