@@ -202,7 +202,10 @@ def run_one(study, suite, task, kind, seed, steps, args) -> dict:
     if not out:
         out = {"study": study, "suite": suite, "task": task, "kind": kind, "seed": seed, "steps": steps,
                "source": source, "train_seconds": round(train_s or 0), "demos": ds.n_episodes, "frames": len(ds),
-               "distinct_start_states": ds.meta.get("distinct_start_states"), "episodes": args.episodes}
+               "distinct_start_states": ds.meta.get("distinct_start_states"), "episodes": args.episodes,
+               # evaluate() seeds the policy's sampling noise since 2026-12-18; runs without this field drew it
+               # from torch's global RNG (the same episodes, other noise)
+               "eval_noise_seeded": True}
 
     def keep():
         part.parent.mkdir(parents=True, exist_ok=True)
