@@ -29,6 +29,8 @@ the root and under ``"next"``.
 """
 from __future__ import annotations
 
+import warnings
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -166,6 +168,7 @@ class CDPActor(TensorDictModuleBase):
         state = [("cdp", k) for k in self.state_keys]
         self.in_keys = [*policy.obs_keys, *state, "is_init"]
         self.out_keys = ["action", *[("next", *k) for k in state]]
+        self._warned_train = False
         # Checked at every step: plain shapes, not specs, which cost more to build than the step's bookkeeping.
         self._state_shapes = {k: tuple(spec.shape) for k, spec in self.state_specs().items()}
 
@@ -208,6 +211,11 @@ class CDPActor(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
         policy = self.policy
+        if policy.training and cfg.dropout > 0 and not self._warned_train:
+            # A loaded checkpoint is in train mode, as every torch module: its actions would be dropout noise.
+            self._warned_train = True
+            warnings.warn("CDPActor: the policy is in train mode (dropout on), so its actions are perturbed by "
+                          "dropout; call policy.eval() before acting", stacklevel=2)
         dev = policy.device
         batch = tensordict.batch_size
         flat = tensordict.reshape(-1) if len(batch) != 1 else tensordict

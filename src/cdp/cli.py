@@ -641,6 +641,19 @@ def cmd_history_use(args):
     return result
 
 
+def cmd_export(args):
+    """A checkpoint's encoder and cached AR step as programs that run with torch alone (see cdp.export)."""
+    from .policy import CausalDiffusionPolicy
+
+    _at_least("--batch", args.batch, 1)
+    if not Path(args.checkpoint).exists():
+        raise CLIError(f"--checkpoint {args.checkpoint} does not exist")
+    policy = CausalDiffusionPolicy.load(args.checkpoint, map_location=args.device or "cpu")
+    folder = policy.export(args.out, batch=args.batch, aot=args.aot)
+    print(f"wrote {folder}: load it with `from cdp_runtime import ExportedPolicy` (sys.path += [{str(folder)!r}])")
+    return folder
+
+
 def cmd_quickstart(args):
     """Demonstrations -> a small CDP -> evaluation, on MetaWorld reach with state observations."""
     preset = PRESETS["quickstart"]
@@ -750,6 +763,13 @@ def _parser():
     h.add_argument("--shift", type=int, help="steps back for the shifted history (default: the history length)")
     h.add_argument("--json")
 
+    x = sub.add_parser("export", help="a checkpoint as torch.export programs for deployment (torch alone)")
+    x.add_argument("--checkpoint", required=True, type=Path)
+    x.add_argument("--out", required=True, type=Path, help="the export folder (refused if a folder of yours)")
+    x.add_argument("--batch", type=int, default=1, help="envs stepped at once")
+    x.add_argument("--aot", action="store_true", help="also compile with AOTInductor (minutes)")
+    x.add_argument("--device")
+
     q = sub.add_parser("quickstart", help="demos -> train -> eval on MetaWorld reach, in minutes on a CPU")
     q.add_argument("--out", default="outputs/quickstart", type=Path)
     q.add_argument("--policy", default="cdp", choices=("cdp", "dp"))
@@ -771,7 +791,7 @@ def main(argv=None) -> int:
 
     try:
         {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "import": cmd_import,
-         "history-use": cmd_history_use, "quickstart": cmd_quickstart}[args.command](args)
+         "history-use": cmd_history_use, "export": cmd_export, "quickstart": cmd_quickstart}[args.command](args)
     except (CLIError, DatasetError, ValueError, KeyError, RuntimeError, FloatingPointError, OSError, ImportError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         if isinstance(err, KeyError) and isinstance(message, str) and message.isidentifier():

@@ -1,0 +1,181 @@
+"""Export a policy for deployment: the encoder and the cached AR step as ``torch.export`` programs.
+
+``export(policy, folder)`` writes::
+
+    folder/encode.pt2        observations (B, obs_frames, *frame) in env units -> tokens (B, T_mem, D)
+    folder/ar_step.pt2       tokens, history, mask, chunk tokens, step, noise[, K/V cache]
+                             -> the queue (normalised and in env units)[, the next K/V cache]
+    folder/*.aoti.pt2        the same, compiled ahead of time by AOTInductor (``aot=True``)
+    folder/export.json       the state layout and the schedule of chunks and AR steps
+    folder/cdp_runtime.py    the stepping loop (:mod:`cdp.runtime`), torch alone
+
+The normaliser is inside the programs, so they take and give env units. The
+programs are traced in float32 on the policy's device for a fixed batch; the
+state between AR steps (the history, the queue, the chunk tokens, the K/V
+cache) is what :class:`cdp.CDPActor` keeps, held by the runtime instead of a
+tensordict. The folder is written beside its destination and renamed into
+place, so an interrupted export leaves no half folder; an existing folder is
+replaced only if it is an earlier export (a user's folder is refused).
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from . import runtime
+from .folders import FolderError, fsync_dir
+
+__all__ = ["export_policy"]
+
+log = logging.getLogger(__name__)
+
+
+class _Encode(nn.Module):
+    """The policy's observation tokens from plain tensors, in the order of ``policy.obs_keys``."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, *obs):
+        td = TensorDict(dict(zip(self.policy.obs_keys, obs)), batch_size=[obs[0].shape[0]])
+        return self.policy.encode(td)                                         # (B, T_mem, D)
+
+
+class _ARStep(nn.Module):
+    """One AR step as the actor runs it: the queue in both units, and the cache the next AR step reads."""
+
+    def __init__(self, policy, use_cache: bool):
+        super().__init__()
+        self.policy = policy
+        self.use_cache = use_cache
+
+    def forward(self, obs_tokens, action_history, history_mask, chunk_obs, step, noise, kv_cache=None):
+        policy = self.policy
+        targets, kv = policy.sampler.sample(obs_tokens, action_history, history_mask, chunk_obs.to(obs_tokens.dtype),
+                                            step, noise=noise, past_kv=kv_cache)
+        queue = targets[:, : policy.config.n_valid]                           # (B, n_valid, A), normalised
+        actions = policy.normalizer.unnormalize("action", queue)              # (B, n_valid, A), env units
+        if not self.use_cache:
+            return queue, actions
+        keep = kv_cache.shape[-2]
+        return queue, actions, kv[..., kv.shape[-2] - keep:, :].to(kv_cache.dtype)  # (B, layers, 2, H, keep, d)
+
+
+def _aot_difference(folder: Path, obs: list) -> float:
+    """Largest difference between the actions of the packages and of the programs over three AR steps."""
+    compiled, programs = runtime.ExportedPolicy(folder), runtime.ExportedPolicy(folder, aot=False)
+    g = torch.Generator().manual_seed(1)
+    worst = 0.0
+    for _ in range(3 * compiled.meta["n_valid"]):
+        frame = {k if isinstance(k, str) else tuple(k): torch.randn(x.shape, generator=g)
+                 for k, x in zip(compiled.meta["obs_keys"], obs)}
+        worst = max(worst, (compiled.act(frame) - programs.act(frame)).abs().max().item())
+    return worst
+
+
+@contextlib.contextmanager
+def _eager(sampler):
+    """The sampler's eager denoising step while exporting (a compiled step cannot be traced again)."""
+    compiled, sampler._compiled = sampler._compiled, None
+    try:
+        yield
+    finally:
+        sampler._compiled = compiled
+
+
+def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: bool | None = None) -> Path:
+    """Write ``policy``'s encoder and AR step to ``folder`` (see the module's docstring); returns the folder.
+
+    Args:
+        policy: a :class:`~cdp.CausalDiffusionPolicy` (put in eval mode).
+        folder: where to write; refused if it exists and is not an earlier export.
+        batch: the number of envs the programs step at once.
+        aot: also compile each program with AOTInductor (``*.aoti.pt2``,
+            loaded in preference by the runtime): C++ kernels, no Python
+            between them; minutes of compiling.
+        use_cache: as :class:`~cdp.CDPActor`'s (default: cache when it is exact).
+    """
+    from .actor import CDPActor
+
+    folder = Path(folder)
+    if folder.exists() and not (folder / "export.json").exists():
+        raise FolderError(f"export: {folder} exists and is not a cdp export (no export.json); give a new folder")
+    policy.eval()
+    actor = CDPActor(policy, use_cache=use_cache, cache_dtype=torch.float32)
+    cfg = policy.config
+    dev = policy.device
+    specs = actor.state_specs()
+    g = torch.Generator().manual_seed(0)
+    obs = [torch.randn(batch, cfg.obs_frames, *policy.obs_shapes[k], generator=g).to(dev) for k in policy.obs_keys]
+    state = {k: torch.zeros(batch, *spec.shape, dtype=spec.dtype, device=dev) for k, spec in specs.items()}
+    started = time.perf_counter()
+    with torch.no_grad(), _eager(policy.sampler):
+        encode = torch.export.export(_Encode(policy), tuple(obs))
+        tokens = encode.module()(*obs)
+        inputs = [tokens, state["action_history"], state["history_mask"], state["chunk_obs"],
+                  torch.zeros(batch, dtype=torch.long, device=dev),
+                  torch.zeros(batch, cfg.horizon, policy.action_dim, device=dev)]
+        if actor.use_cache:
+            inputs.append(state["kv_cache"])
+        ar_step = torch.export.export(_ARStep(policy, actor.use_cache), tuple(inputs))
+    log.info("export: traced the encoder and the AR step in %.1f s", time.perf_counter() - started)
+    meta = {
+        "format": runtime.FORMAT,
+        "batch": batch,
+        "obs_keys": [k if isinstance(k, str) else list(k) for k in policy.obs_keys],
+        "obs_shapes": [list(policy.obs_shapes[k]) for k in policy.obs_keys],
+        "obs_frames": cfg.obs_frames,
+        "action_dim": policy.action_dim,
+        "history": cfg.history,
+        "chunk": cfg.chunk,
+        "n_valid": cfg.n_valid,
+        "horizon": cfg.horizon,
+        "use_cache": actor.use_cache,
+        "state_dtype": "float32",
+        "state_shapes": {k: list(spec.shape) for k, spec in specs.items() if k != "step"},
+        "device": str(dev),
+        "torch": torch.__version__,
+    }
+    parent = folder.resolve().parent
+    parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=parent))
+    try:
+        torch.export.save(encode, str(work / "encode.pt2"))
+        torch.export.save(ar_step, str(work / "ar_step.pt2"))
+        shutil.copyfile(runtime.__file__, work / "cdp_runtime.py")
+        (work / "export.json").write_text(json.dumps(meta, indent=1))
+        if aot:
+            for name, program in (("encode", encode), ("ar_step", ar_step)):
+                started = time.perf_counter()
+                torch._inductor.aoti_compile_and_package(program, package_path=str(work / f"{name}.aoti.pt2"))
+                log.info("export: compiled %s ahead of time in %.1f s", name, time.perf_counter() - started)
+            meta["aot_max_abs_diff"] = _aot_difference(work, obs)
+            if meta["aot_max_abs_diff"] > 1e-5:
+                log.warning("export: the AOTInductor packages' actions differ from the programs' by up to %.1e "
+                            "over three AR steps (ExportedPolicy(..., aot=False) runs the programs)",
+                            meta["aot_max_abs_diff"])
+            (work / "export.json").write_text(json.dumps(meta, indent=1))
+        fsync_dir(work)
+        if folder.exists():  # an earlier export: moved aside, then removed once the new one is in place
+            old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=parent))
+            os.replace(folder, old / folder.name)
+            os.replace(work, folder)
+            shutil.rmtree(old)
+        else:
+            os.replace(work, folder)
+        fsync_dir(parent)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return folder

@@ -1,0 +1,142 @@
+"""Run a policy exported by ``cdp export`` (:meth:`cdp.CausalDiffusionPolicy.export`) with torch alone.
+
+This file imports nothing but torch and the standard library: ``export``
+copies it into the export folder as ``cdp_runtime.py``, so a robot computer
+needs torch and the folder, not cdp::
+
+    import sys; sys.path.insert(0, "exported")
+    from cdp_runtime import ExportedPolicy
+
+    policy = ExportedPolicy("exported")      # the programs, their state layout, the schedule of AR steps
+    policy.reset()                           # at every episode start
+    action = policy.act({"observation": obs})  # obs: (B, obs_frames, *frame), the env's units
+
+It does what :class:`cdp.CDPActor` does for envs in lockstep: the current
+observation's tokens at each chunk boundary, an AR step when the queue is
+empty (the cached step: only the chunks executed since the last AR step are
+computed, beside the K/V of the older ones), then the next queued action,
+appended to the history. With ``deterministic=True`` (the default) each AR
+step starts from zero noise, as the actor under TorchRL's DETERMINISTIC
+exploration type, so the actions equal the policy's to float precision.
+"""
+from __future__ import annotations
+
+import json
+import pathlib
+
+import torch
+
+__all__ = ["ExportedPolicy", "FORMAT"]
+
+FORMAT = "cdp.Export/1"
+
+
+def load_program(folder: pathlib.Path, name: str, aot: bool = True):
+    """The callable ``name`` of an export folder: its AOTInductor package when there is one (and ``aot``), else
+    the program."""
+    package = folder / f"{name}.aoti.pt2"
+    if aot and package.exists():
+        return torch._inductor.aoti_load_package(str(package))
+    path = folder / f"{name}.pt2"
+    if not path.exists():
+        raise FileNotFoundError(f"ExportedPolicy: {path} is missing (an export folder holds encode.pt2, ar_step.pt2 "
+                                "and export.json)")
+    return torch.export.load(str(path)).module()
+
+
+class ExportedPolicy:
+    """An exported CDP policy stepping B envs in lockstep, its state held here.
+
+    Args:
+        folder: what ``cdp export`` wrote.
+        deterministic: start each AR step from zero noise (the default);
+            ``False`` draws N(0, I) noise from ``seed``.
+        seed: the noise generator's seed when not deterministic.
+        aot: run the AOTInductor packages when the folder has them
+            (``export.json``'s ``aot_max_abs_diff`` says how far their
+            actions were from the programs' at export); ``False`` runs the
+            programs.
+
+    Example:
+        >>> import torch, tempfile
+        >>> from torchrl.data import Bounded, Composite, Unbounded
+        >>> from cdp import CDPConfig, CausalDiffusionPolicy
+        >>> cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2)
+        >>> policy = CausalDiffusionPolicy.from_specs(
+        ...     Composite(observation=Unbounded(shape=(2, 5))), Bounded(-1, 1, shape=(3,)), cfg).eval()
+        >>> folder = tempfile.mkdtemp()
+        >>> policy.export(folder)
+        >>> exported = ExportedPolicy(folder)
+        >>> exported.reset()
+        >>> exported.act({"observation": torch.zeros(1, 2, 5)}).shape
+        torch.Size([1, 3])
+    """
+
+    def __init__(self, folder, deterministic: bool = True, seed: int = 0, aot: bool = True):
+        self.folder = pathlib.Path(folder)
+        meta_path = self.folder / "export.json"
+        if not meta_path.exists():
+            raise FileNotFoundError(f"ExportedPolicy: {meta_path} is missing; is {self.folder} a `cdp export` folder?")
+        self.meta = json.loads(meta_path.read_text())
+        if self.meta.get("format") != FORMAT:
+            raise ValueError(f"ExportedPolicy: {meta_path} has format {self.meta.get('format')!r}, this runtime reads "
+                             f"{FORMAT!r}; export the policy again with this cdp")
+        self.encode = load_program(self.folder, "encode", aot)
+        self.ar_step = load_program(self.folder, "ar_step", aot)
+        self.deterministic = deterministic
+        self.generator = torch.Generator().manual_seed(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episode: an empty history, an empty cache, step 0."""
+        m = self.meta
+        dtype = getattr(torch, m["state_dtype"])
+        self.state = {
+            "action_history": torch.zeros(m["batch"], *m["state_shapes"]["action_history"]),
+            "history_mask": torch.zeros(m["batch"], *m["state_shapes"]["history_mask"], dtype=torch.bool),
+            "chunk_obs": torch.zeros(m["batch"], *m["state_shapes"]["chunk_obs"], dtype=dtype),
+            "action_queue": torch.zeros(m["batch"], *m["state_shapes"]["action_queue"]),
+        }
+        if m["use_cache"]:
+            self.state["kv_cache"] = torch.zeros(m["batch"], *m["state_shapes"]["kv_cache"], dtype=dtype)
+        self.queue = torch.zeros(m["batch"], *m["state_shapes"]["action_queue"])  # env units
+        self.tokens = None
+        self.step = 0
+
+    @torch.no_grad()
+    def act(self, observation: dict) -> torch.Tensor:
+        """The next action (B, A) in env units, for observations (B, obs_frames, *frame) keyed as the policy's."""
+        m, s = self.meta, self.state
+        obs = []
+        for key, shape in zip(m["obs_keys"], m["obs_shapes"]):
+            name = key if isinstance(key, str) else tuple(key)
+            if name not in observation:
+                raise KeyError(f"ExportedPolicy.act: no observation {name!r} (the policy reads {m['obs_keys']})")
+            x = torch.as_tensor(observation[name], dtype=torch.float32)
+            if list(x.shape) != [m["batch"], m["obs_frames"], *shape]:
+                raise ValueError(f"ExportedPolicy.act: observation {name!r} has shape {list(x.shape)}, the export "
+                                 f"takes {[m['batch'], m['obs_frames'], *shape]}")
+            obs.append(x)
+        pos = self.step
+        at_chunk = pos % m["chunk"] == 0
+        if at_chunk:
+            self.tokens = self.encode(*obs)                                   # (B, T_mem, D)
+        if pos % m["n_valid"] == 0:
+            shape = (m["batch"], m["horizon"], m["action_dim"])
+            noise = (torch.zeros(shape) if self.deterministic else torch.randn(shape, generator=self.generator))
+            step = torch.full((m["batch"],), pos, dtype=torch.long)
+            inputs = [self.tokens, s["action_history"], s["history_mask"], s["chunk_obs"], step, noise]
+            if m["use_cache"]:
+                s["action_queue"], self.queue, s["kv_cache"] = self.ar_step(*inputs, s["kv_cache"])
+            else:
+                s["action_queue"], self.queue = self.ar_step(*inputs)
+        i = pos % m["n_valid"]
+        action_n = s["action_queue"][:, i]                                    # (B, A), normalised
+        if m["history"]:
+            s["action_history"] = torch.cat([s["action_history"][:, 1:], action_n[:, None]], dim=1)
+            s["history_mask"] = torch.cat([s["history_mask"][:, 1:], torch.ones_like(s["history_mask"][:, :1])], dim=1)
+            if at_chunk:
+                tokens = self.tokens[:, None].to(s["chunk_obs"].dtype)
+                s["chunk_obs"] = torch.cat([s["chunk_obs"][:, 1:], tokens], dim=1)
+        self.step += 1
+        return self.queue[:, i].clone()
