@@ -27,7 +27,7 @@ import torch
 from _common import header, save_bars, time_ms, write
 from cdp import CDPConfig, CausalDiffusionPolicy
 from cdp.modules import DiffusionSampler
-from kv_cache import ar_step
+from cdp.modules import steady_ar_step
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from helpers import window_batch  # noqa: E402
@@ -56,7 +56,7 @@ def ar_variant(cfg, B, device, dtype, kind):
         sampler.optimize_for_inference(None if dtype == torch.float32 else dtype)
         if kind == "cuda graphs":
             sampler._inductor["triton.cudagraphs"] = True  # read when the first call compiles
-    inputs = {k: v.to(device) for k, v in ar_step(sampler, cfg, B, use_cache=True).inputs.items()}
+    inputs = {k: v.to(device) for k, v in steady_ar_step(sampler, B, use_cache=True).inputs.items()}
 
     def call():
         if kind == "cuda graphs":

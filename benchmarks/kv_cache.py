@@ -12,27 +12,7 @@ import torch
 
 from _common import RESULTS, fmt, header, time_ms, write
 from cdp import CDPConfig
-from cdp.modules import DiffusionSampler
-
-
-def ar_step(sampler, cfg, B, use_cache, A=4, T_mem=2, dtype=torch.float32):
-    """One AR step in steady state: a full history, the newest n_valid slots not cached yet."""
-    L = cfg.history
-    g = torch.Generator().manual_seed(0)
-    obs = torch.randn(B, T_mem, cfg.d_model, generator=g).to(dtype)
-    history = torch.randn(B, L, A, generator=g).to(dtype)
-    mask = torch.ones(B, L, dtype=torch.bool)
-    chunk_obs = torch.randn(B, cfg.n_chunks, T_mem, cfg.d_model, generator=g).to(dtype)
-    step = torch.full((B,), 1000, dtype=torch.long)
-    noise = torch.randn(B, cfg.horizon, A, generator=g).to(dtype)
-    past = torch.randn(B, cfg.n_layers, 2, cfg.n_heads, L - min(cfg.n_valid, L), cfg.d_head, generator=g).to(dtype)
-
-    def run():
-        with torch.inference_mode():
-            sampler.sample(obs, history, mask, chunk_obs, step, noise=noise, past_kv=past if use_cache else None)
-
-    run.inputs = dict(obs=obs, history=history, mask=mask, chunk_obs=chunk_obs, step=step, noise=noise, past=past)
-    return run
+from cdp.modules import DiffusionSampler, steady_ar_step
 
 
 def predicted(cfg) -> float:
@@ -46,8 +26,8 @@ def measure(cfg, B, rounds, iters, optimized=False, dtype=torch.float32):
     sampler = DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
     if optimized:
         sampler.optimize_for_inference()
-    cached = time_ms(ar_step(sampler, cfg, B, True, dtype=dtype), rounds, iters)
-    uncached = time_ms(ar_step(sampler, cfg, B, False, dtype=dtype), rounds, iters)
+    cached = time_ms(steady_ar_step(sampler, B, True, dtype=dtype), rounds, iters)
+    uncached = time_ms(steady_ar_step(sampler, B, False, dtype=dtype), rounds, iters)
     return cached, uncached
 
 

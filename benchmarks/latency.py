@@ -14,7 +14,7 @@ import torch
 from _common import fmt, header, save_bars, time_ms, write
 from cdp import CDPConfig
 from cdp.modules import DiffusionSampler
-from kv_cache import ar_step
+from cdp.modules import steady_ar_step
 
 
 def main():
@@ -33,7 +33,7 @@ def main():
                 sampler = DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
                 if compiled:
                     sampler.optimize_for_inference()
-                run = ar_step(sampler, cfg, 1, use_cache=True, dtype=dtype)
+                run = steady_ar_step(sampler, 1, use_cache=True, dtype=dtype)
                 try:
                     t = time_ms(run, rounds, iters, warmup=5 if compiled else 2)
                 except Exception as err:  # a compile failure is a result too

@@ -21,7 +21,7 @@ from _common import header, save_bars, write
 from cdp import CDPConfig
 from cdp.modules import DiffusionSampler
 from cdp.modules.diffusion import _identity_guards
-from kv_cache import ar_step
+from cdp.modules import steady_ar_step
 
 
 # How far a compiled variant's normalised actions (in [-1, 1]) may be from eager float32's on the same noise:
@@ -65,8 +65,8 @@ def variant(cfg, dtype, kind, cpp):
     sampler = DiffusionSampler(action_dim=4, config=cfg).eval()
     if kind != "eager":
         sampler.optimize_for_inference(None if dtype == torch.float32 else dtype)
-    run = ar_step(sampler, cfg, 1, use_cache=True)
-    env = run.inputs  # ar_step's tensors, so every variant is called on the same ones
+    run = steady_ar_step(sampler, 1, use_cache=True)
+    env = run.inputs  # steady_ar_step's tensors, so every variant is called on the same ones
     if kind == "one graph":
         sample = whole_loop(sampler)
 

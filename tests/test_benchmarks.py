@@ -9,7 +9,7 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 @pytest.mark.parametrize("script", ["kv_cache", "latency", "train_throughput", "collector", "composition",
-                                    "one_graph", "gpu"])
+                                    "one_graph", "gpu", "deploy"])
 def test_benchmark_script_runs(script):
     proc = subprocess.run([sys.executable, f"{script}.py", "--quick"], cwd=BENCH, capture_output=True, text=True,
                           timeout=600)

@@ -101,7 +101,7 @@ def test_export_keeps_a_users_folder_and_names_a_wrong_observation(tmp_path):
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep me")
-    with pytest.raises(FolderError, match="not a cdp export"):
+    with pytest.raises(FolderError, match="holds files and is not a cdp export"):
         policy.export(mine)
     assert (mine / "notes.txt").read_text() == "keep me"
     folder = policy.export(tmp_path / "exported")

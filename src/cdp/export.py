@@ -45,11 +45,13 @@ class _Encode(nn.Module):
 
     def __init__(self, policy):
         super().__init__()
-        self.policy = policy
+        # Only the parts this program runs are submodules, so only their weights go into it.
+        self.encoder, self.normalizer = policy.encoder, policy.normalizer
+        object.__setattr__(self, "_policy", policy)
 
     def forward(self, *obs):
-        td = TensorDict(dict(zip(self.policy.obs_keys, obs)), batch_size=[obs[0].shape[0]])
-        return self.policy.encode(td)                                         # (B, T_mem, D)
+        td = TensorDict(dict(zip(self._policy.obs_keys, obs)), batch_size=[obs[0].shape[0]])
+        return self._policy.encode(td)                                        # (B, T_mem, D)
 
 
 class _ARStep(nn.Module):
@@ -57,11 +59,12 @@ class _ARStep(nn.Module):
 
     def __init__(self, policy, use_cache: bool):
         super().__init__()
-        self.policy = policy
+        self.sampler, self.normalizer = policy.sampler, policy.normalizer
+        object.__setattr__(self, "_policy", policy)
         self.use_cache = use_cache
 
     def forward(self, obs_tokens, action_history, history_mask, chunk_obs, step, noise, kv_cache=None):
-        policy = self.policy
+        policy = self._policy
         targets, kv = policy.sampler.sample(obs_tokens, action_history, history_mask, chunk_obs.to(obs_tokens.dtype),
                                             step, noise=noise, past_kv=kv_cache)
         queue = targets[:, : policy.config.n_valid]                           # (B, n_valid, A), normalised
@@ -99,7 +102,8 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
 
     Args:
         policy: a :class:`~cdp.CausalDiffusionPolicy` (put in eval mode).
-        folder: where to write; refused if it exists and is not an earlier export.
+        folder: where to write: a new or empty folder, or an earlier export (replaced); a folder
+            holding anything else is refused.
         batch: the number of envs the programs step at once.
         aot: also compile each program with AOTInductor (``*.aoti.pt2``,
             loaded in preference by the runtime): C++ kernels, no Python
@@ -109,8 +113,9 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
     from .actor import CDPActor
 
     folder = Path(folder)
-    if folder.exists() and not (folder / "export.json").exists():
-        raise FolderError(f"export: {folder} exists and is not a cdp export (no export.json); give a new folder")
+    if folder.exists() and not (folder / "export.json").exists() and any(folder.iterdir()):
+        raise FolderError(f"export: {folder} holds files and is not a cdp export (no export.json); give a new "
+                          "or an empty folder")
     policy.eval()
     actor = CDPActor(policy, use_cache=use_cache, cache_dtype=torch.float32)
     cfg = policy.config

@@ -56,6 +56,10 @@ class ExportedPolicy:
             (``export.json``'s ``aot_max_abs_diff`` says how far their
             actions were from the programs' at export); ``False`` runs the
             programs.
+        threads: torch's intra-op threads for this process (``None``
+            leaves them). On a 2-core machine with another process busy, 1
+            thread kept the AR step's p99 within 1.1-1.5x the quiet p50 and 2
+            threads made it 5-6.5x (``benchmarks/results/deploy.md``).
 
     Example:
         >>> import torch, tempfile
@@ -64,15 +68,17 @@ class ExportedPolicy:
         >>> cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2)
         >>> policy = CausalDiffusionPolicy.from_specs(
         ...     Composite(observation=Unbounded(shape=(2, 5))), Bounded(-1, 1, shape=(3,)), cfg).eval()
-        >>> folder = tempfile.mkdtemp()
-        >>> policy.export(folder)
+        >>> folder = policy.export(tempfile.mkdtemp())
         >>> exported = ExportedPolicy(folder)
         >>> exported.reset()
         >>> exported.act({"observation": torch.zeros(1, 2, 5)}).shape
         torch.Size([1, 3])
     """
 
-    def __init__(self, folder, deterministic: bool = True, seed: int = 0, aot: bool = True):
+    def __init__(self, folder, deterministic: bool = True, seed: int = 0, aot: bool = True,
+                 threads: int | None = None):
+        if threads is not None:
+            torch.set_num_threads(threads)
         self.folder = pathlib.Path(folder)
         meta_path = self.folder / "export.json"
         if not meta_path.exists():

@@ -24,7 +24,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from .transformer import CausalActionTransformer
 
-__all__ = ["NoiseSchedule", "DiffusionSampler", "initial_noise"]
+__all__ = ["NoiseSchedule", "DiffusionSampler", "initial_noise", "steady_ar_step"]
 
 _DETERMINISTIC = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN, ExplorationType.MEDIAN)
 
@@ -363,3 +363,48 @@ class DiffusionSampler(TensorDictModuleBase):
         targets, _ = self.sample(flat, history, mask, chunk_obs, step)
         tensordict.set(self.out_keys[0], targets.reshape(*batch, *targets.shape[1:]))
         return tensordict
+
+
+def steady_ar_step(sampler: DiffusionSampler, batch: int = 1, use_cache: bool = True, n_tokens: int = 2,
+                   dtype: torch.dtype = torch.float32, seed: int = 0):
+    """A callable that runs one AR step in steady state: what cdp's benchmarks time, for a harness of yours.
+
+    Steady state is the AR step an actor runs mid-episode: a full history of
+    ``L`` actions, the newest ``min(n_valid, L)`` of them not cached yet (the
+    cached step computes them beside the targets), env step 1000, fixed
+    noise; uncached (``use_cache=False``) recomputes all ``L`` at every
+    denoising step. The inputs are drawn once from ``seed`` (in ``dtype``, on
+    the sampler's device) and kept in ``run.inputs``; each call runs
+    ``sampler.sample`` under ``inference_mode``, compiled if the sampler was
+    optimised, and returns its ``(targets, kv)``.
+
+    Example:
+        >>> import torch
+        >>> from cdp import CDPConfig
+        >>> cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2)
+        >>> run = steady_ar_step(DiffusionSampler(action_dim=3, config=cfg).eval())
+        >>> run()[0].shape, run.inputs["past"].shape
+        (torch.Size([1, 6, 3]), torch.Size([1, 2, 2, 4, 4, 8]))
+    """
+    cfg, A, B = sampler.config, sampler.action_dim, batch
+    L = cfg.history
+    device = sampler.schedule.alphas_cumprod.device
+    g = torch.Generator().manual_seed(seed)
+
+    def draw(*shape):
+        return torch.randn(*shape, generator=g).to(device=device, dtype=dtype)
+
+    inputs = dict(obs=draw(B, n_tokens, cfg.d_model), history=draw(B, L, A),
+                  mask=torch.ones(B, L, dtype=torch.bool, device=device),
+                  chunk_obs=draw(B, cfg.n_chunks, n_tokens, cfg.d_model),
+                  step=torch.full((B,), 1000, dtype=torch.long, device=device), noise=draw(B, cfg.horizon, A),
+                  past=draw(B, cfg.n_layers, 2, cfg.n_heads, L - min(cfg.n_valid, L), cfg.d_head))
+
+    def run():
+        x = inputs
+        with torch.inference_mode():
+            return sampler.sample(x["obs"], x["history"], x["mask"], x["chunk_obs"], x["step"], noise=x["noise"],
+                                  past_kv=x["past"] if use_cache else None)
+
+    run.inputs = inputs
+    return run
