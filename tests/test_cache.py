@@ -183,3 +183,29 @@ def test_each_optimised_sampler_compiles_its_own_graphs():
             before = counters["stats"]["unique_graphs"]
             run_ar_steps(sampler, cfg, 2, use_cache=True)  # two graphs: the first denoising step, the later ones
             assert counters["stats"]["unique_graphs"] - before == 2, f"sampler {seed} ran eager"
+
+
+def test_optimize_for_inference_compiles_at_the_call_and_says_when_a_shape_runs_eager(caplog):
+    """``batch_sizes`` compiles the graphs the actor's AR step runs, logged; a shape past the limit warns."""
+    import logging
+
+    from torch._dynamo.utils import counters
+
+    from cdp.modules import steady_ar_step
+
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, n_heads=4,
+                    cyclic_period=16, num_inference_steps=3)
+    torch.manual_seed(0)
+    sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
+    eager = {B: steady_ar_step(sampler, B)()[0] for B in (2, 3)}
+    with caplog.at_level(logging.INFO, logger="cdp.modules.diffusion"):
+        sampler.optimize_for_inference(batch_sizes=(2,))
+    assert "compiling the denoising step for batch 2, history 8, 4 cached slots (2 graph(s))" in caplog.text
+    assert "compiled for batch 2 in" in caplog.text
+    graphs = counters["stats"]["unique_graphs"]
+    got, _ = steady_ar_step(sampler, 2)()  # the actor's call at that shape: no new graph
+    assert counters["stats"]["unique_graphs"] == graphs
+    torch.testing.assert_close(got, eager[2], atol=1e-4, rtol=0)
+    with torch._dynamo.config.patch(recompile_limit=3), pytest.warns(UserWarning, match="past Dynamo's recompile"):
+        got, _ = steady_ar_step(sampler, 3)()
+    torch.testing.assert_close(got, eager[3], atol=1e-4, rtol=0)

@@ -146,7 +146,7 @@ class CausalDiffusionPolicy(TensorDictSequential):
     def sampler(self) -> DiffusionSampler:
         return self.module[1]
 
-    def optimize_for_inference(self, dtype: torch.dtype | None = None) -> "CausalDiffusionPolicy":
+    def optimize_for_inference(self, dtype: torch.dtype | None = None, batch_sizes=()) -> "CausalDiffusionPolicy":
         """Compile the denoising step with the weights frozen in (see :meth:`DiffusionSampler.optimize_for_inference`).
 
         For deployment and evaluation, after training: about 1.5x faster
@@ -154,10 +154,14 @@ class CausalDiffusionPolicy(TensorDictSequential):
         a CPU with AMX (``benchmarks/results/kv_cache.md``), with the policy,
         its inputs and outputs still float32; an actor made afterwards keeps
         its K/V cache and chunk tokens in the step's bfloat16 (half the
-        state per frame). Each new batch size compiles once.
+        state per frame). Each new batch size compiles once, at its first AR
+        step, or at this call for the ``batch_sizes`` given (``(1,)`` for one
+        robot, the number of envs for a collector in lockstep); each compile
+        is logged with its time, and a shape past Dynamo's recompile limit
+        warns that it runs eager.
         """
         self.eval()
-        self.sampler.optimize_for_inference(dtype)
+        self.sampler.optimize_for_inference(dtype, batch_sizes=batch_sizes, n_tokens=self.n_tokens)
         return self
 
     @property

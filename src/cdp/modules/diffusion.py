@@ -12,8 +12,11 @@ saves a heavy runtime dependency.
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
+import time
 import types
+import warnings
 
 import torch
 from tensordict import TensorDictBase
@@ -25,6 +28,8 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from .transformer import CausalActionTransformer
 
 __all__ = ["NoiseSchedule", "DiffusionSampler", "initial_noise", "steady_ar_step"]
+
+log = logging.getLogger(__name__)
 
 _DETERMINISTIC = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN, ExplorationType.MEDIAN)
 
@@ -173,7 +178,8 @@ class DiffusionSampler(TensorDictModuleBase):
             return self._autocast_dtype
         return self.transformer.action_in.weight.dtype
 
-    def optimize_for_inference(self, dtype: torch.dtype | None = None) -> "DiffusionSampler":
+    def optimize_for_inference(self, dtype: torch.dtype | None = None, batch_sizes=(), n_tokens: int = 2
+                               ) -> "DiffusionSampler":
         """Compile the denoising step for sampling, with the weights frozen in (Inductor ``freezing``).
 
         Freezing turns the weights into constants, so Inductor prepacks them
@@ -201,6 +207,15 @@ class DiffusionSampler(TensorDictModuleBase):
         sampler) a call runs eager again. Only :meth:`sample` uses the
         compiled step (``loss`` stays eager); ``train()`` drops it, and new
         weights need a new call.
+
+        ``batch_sizes`` compiles at this call, for each batch size, the two
+        graphs a cached AR step runs (the first denoising step with the new
+        history, the later ones), on inputs shaped as :class:`~cdp.CDPActor`
+        gives them (``n_tokens`` observation tokens). Every first call of a
+        shape logs (``logging``, logger ``cdp.modules.diffusion``) what it
+        compiles and how long it took, and a shape past the recompile limit
+        warns that it runs eager (the count is this sampler's own: the
+        graphs each shape needs, against ``torch._dynamo.config.recompile_limit``).
         """
         if dtype not in (None, torch.float32, torch.bfloat16, torch.float16):
             raise ValueError(f"optimize_for_inference: dtype must be float32, bfloat16 or float16, got {dtype}")
@@ -234,7 +249,27 @@ class DiffusionSampler(TensorDictModuleBase):
         self._inductor = inductor  # read at the first call of each shape, when Inductor compiles
         self._compiled = (compiled, settings)  # not a submodule: the state dict stays as it was
         self._autocast_dtype = dtype if autocast else None
+        self._graphs = {}  # shape of a sample call -> the graphs it needs (Dynamo keeps them per code object)
+        for batch in batch_sizes:
+            steady_ar_step(self, batch, use_cache=True, n_tokens=n_tokens)()
         return self
+
+    def _note_shape(self, key, graphs: int):
+        """Account for a compiled call's shape: the first of each is logged and timed, one past the limit warned."""
+        if key in self._graphs:
+            return None
+        limit = torch._dynamo.config.recompile_limit
+        used = sum(self._graphs.values())
+        self._graphs[key] = graphs
+        if used + graphs > limit:
+            warnings.warn(f"optimize_for_inference: the sampling shape {key} (batch, history, cached slots) needs "
+                          f"{graphs} more graph(s), past Dynamo's recompile limit of {limit} for this sampler "
+                          f"({used} used), so some or all of its steps run eager; call optimize_for_inference "
+                          "again for the shapes you use, or raise torch._dynamo.config.recompile_limit", stacklevel=3)
+            return None
+        log.info("optimize_for_inference: compiling the denoising step for batch %d, history %d, %s cached "
+                 "slots (%d graph(s))", key[0], key[1], key[2], graphs)
+        return time.perf_counter()
 
     def train(self, mode: bool = True):
         if mode:
@@ -294,6 +329,10 @@ class DiffusionSampler(TensorDictModuleBase):
         if n_new % cfg.chunk:
             raise ValueError(f"past_kv: the uncached history ({n_new} slots) must be whole chunks of {cfg.chunk}")
         denoise, settings = (self._denoise, contextlib.nullcontext) if self._compiled is None else self._compiled
+        started = None
+        if self._compiled is not None:  # a cached step with new history slots runs two graphs: the first, the rest
+            started = self._note_shape((B, L, None if past_kv is None else past_kv.shape[-2]),
+                                       1 if past_kv is None or n_new == 0 else 2)
         net = self.transformer
         timesteps = self.schedule.timesteps
         a_t = self.schedule.alphas_cumprod[timesteps]
@@ -327,6 +366,8 @@ class DiffusionSampler(TensorDictModuleBase):
                 else:
                     x, _ = denoise(x, a_t[i], a_prev[i], obs_tokens, empty_hist, history_mask, empty_obs, step, kv,
                                    memory[i], mask, False)
+        if started is not None:
+            log.info("optimize_for_inference: compiled for batch %d in %.1f s", B, time.perf_counter() - started)
         if past_kv is None:
             kv = None
         return x, kv
@@ -366,17 +407,19 @@ class DiffusionSampler(TensorDictModuleBase):
 
 
 def steady_ar_step(sampler: DiffusionSampler, batch: int = 1, use_cache: bool = True, n_tokens: int = 2,
-                   dtype: torch.dtype = torch.float32, seed: int = 0):
+                   dtype: torch.dtype | None = None, seed: int = 0):
     """A callable that runs one AR step in steady state: what cdp's benchmarks time, for a harness of yours.
 
     Steady state is the AR step an actor runs mid-episode: a full history of
     ``L`` actions, the newest ``min(n_valid, L)`` of them not cached yet (the
     cached step computes them beside the targets), env step 1000, fixed
     noise; uncached (``use_cache=False``) recomputes all ``L`` at every
-    denoising step. The inputs are drawn once from ``seed`` (in ``dtype``, on
-    the sampler's device) and kept in ``run.inputs``; each call runs
-    ``sampler.sample`` under ``inference_mode``, compiled if the sampler was
-    optimised, and returns its ``(targets, kv)``.
+    denoising step. The inputs are drawn once from ``seed`` on the sampler's
+    device, as :class:`~cdp.CDPActor` gives them: in ``dtype`` (default: the
+    weights'), the cache in the step's compute dtype unless ``dtype`` is
+    given; kept in ``run.inputs``. Each call runs
+    ``sampler.sample`` (under ``no_grad``, as the actor does), compiled if
+    the sampler was optimised, and returns its ``(targets, kv)``.
 
     Example:
         >>> import torch
@@ -389,22 +432,23 @@ def steady_ar_step(sampler: DiffusionSampler, batch: int = 1, use_cache: bool = 
     cfg, A, B = sampler.config, sampler.action_dim, batch
     L = cfg.history
     device = sampler.schedule.alphas_cumprod.device
+    cache_dtype = sampler.compute_dtype if dtype is None else dtype
+    dtype = sampler.transformer.action_in.weight.dtype if dtype is None else dtype
     g = torch.Generator().manual_seed(seed)
 
-    def draw(*shape):
+    def draw(*shape, dtype=dtype):
         return torch.randn(*shape, generator=g).to(device=device, dtype=dtype)
 
     inputs = dict(obs=draw(B, n_tokens, cfg.d_model), history=draw(B, L, A),
                   mask=torch.ones(B, L, dtype=torch.bool, device=device),
                   chunk_obs=draw(B, cfg.n_chunks, n_tokens, cfg.d_model),
                   step=torch.full((B,), 1000, dtype=torch.long, device=device), noise=draw(B, cfg.horizon, A),
-                  past=draw(B, cfg.n_layers, 2, cfg.n_heads, L - min(cfg.n_valid, L), cfg.d_head))
+                  past=draw(B, cfg.n_layers, 2, cfg.n_heads, L - min(cfg.n_valid, L), cfg.d_head, dtype=cache_dtype))
 
-    def run():
-        x = inputs
-        with torch.inference_mode():
-            return sampler.sample(x["obs"], x["history"], x["mask"], x["chunk_obs"], x["step"], noise=x["noise"],
-                                  past_kv=x["past"] if use_cache else None)
+    def run():  # under no_grad (``sample``'s), as the actor, collectors and evaluate() call it: Dynamo
+        x = inputs  # guards on the grad mode, and inference_mode would compile graphs the actor never reuses
+        return sampler.sample(x["obs"], x["history"], x["mask"], x["chunk_obs"], x["step"], noise=x["noise"],
+                              past_kv=x["past"] if use_cache else None)
 
     run.inputs = inputs
     return run
