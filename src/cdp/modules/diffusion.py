@@ -127,6 +127,12 @@ class NoiseSchedule(nn.Module):
         return (a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps).to(dtype)
 
 
+def _native_bf16() -> bool:
+    """Whether the CPU computes bfloat16 natively (what oneDNN's bfloat16 kernels need)."""
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(check()) if check is not None else True  # unknown: do not warn
+
+
 def _identity_guards(entries):
     """Dynamo guards a frozen denoising step keeps: everything but the module's bookkeeping.
 
@@ -230,6 +236,10 @@ class DiffusionSampler(TensorDictModuleBase):
                                  options={"guard_filter_fn": _identity_guards})
         device = self.schedule.alphas_cumprod.device.type  # a buffer: it moves with the module
         autocast = dtype in (torch.bfloat16, torch.float16)
+        if device == "cpu" and dtype == torch.bfloat16 and not _native_bf16():
+            warnings.warn("optimize_for_inference(torch.bfloat16): this CPU has no native bfloat16 (no AVX-512 BF16, "
+                          "AMX or AVX-NE-CONVERT), where bfloat16 GEMMs ran 1.5-10x slower than float32's "
+                          "(benchmarks/results/gemm_backends.md): float32 (dtype=None) is faster here", stacklevel=2)
         # On a CPU, Inductor's C++ wrapper calls the step's ~200 kernels from C++ instead of Python:
         # 10-16 % off a cached AR step at the official size, for ~40 % more compile time (one_graph.md).
         inductor = {"freezing": True, "cpp_wrapper": device == "cpu"}

@@ -1,0 +1,161 @@
+"""The cached AR step's small GEMMs on each CPU backend: MKL, MKL prepacked, oneDNN prepacked, Inductor's C++ template.
+
+    python benchmarks/gemm_backends.py [--quick] [--rounds 5]
+
+At batch 1 the AR step's linear layers multiply 8-16 rows (the targets, plus the new history in the
+first denoising step) by the official size's weights (width 256, MLP 1024). Each backend is what one
+of torch's CPU paths calls: ``F.linear`` (aten -> MKL sgemm, or oneDNN in bfloat16), MKL's packed
+GEMM (``mkl._mkl_linear``: what ``optimize_for_inference``'s float32 freezing uses), oneDNN's
+prepacked linear (``mkldnn._linear_pointwise``: what AOTInductor uses, and freezing in bfloat16),
+and Inductor's C++ GEMM template (``max_autotune`` with the CPP backend only), in float32 and
+bfloat16, on 1 and 2 threads, and on 2 threads with another process busy on one core. Beside them
+the 1024-cube matmul rate measured in the same process: the rate the GEMM-bound estimate of the
+step uses. A backend the CPU cannot run (oneDNN bfloat16 without AVX-512 or AVX-NE-CONVERT) is
+listed as such. Writes results/gemm_backends.md and .png (``_quick`` with ``--quick``).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import time
+
+import torch
+import torch.nn.functional as F
+
+from _common import cpu_isa, header, write
+
+SHAPES = [(8, 256, 768), (16, 256, 768), (8, 256, 256), (8, 256, 1024), (8, 1024, 256)]  # rows, in, out
+
+
+def per_call_us(fn, rounds, calls=200):
+    for _ in range(20):
+        fn()
+    times = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        times.append((time.perf_counter() - t0) / calls * 1e6)
+    return statistics.median(times)
+
+
+def backends(x, w, b, compile_template: bool):
+    """name -> a zero-argument callable computing x @ w.T + b, or the reason it cannot run here."""
+    rows = x.shape[0]
+    out = {"aten F.linear": lambda: F.linear(x, w, b)}
+    if x.dtype == torch.float32:
+        packed = torch.ops.mkl._mkl_reorder_linear_weight(w, rows)
+        out["MKL packed"] = lambda: torch.ops.mkl._mkl_linear(x, packed, w, b, rows)
+    try:
+        prepacked = torch.ops.mkldnn._reorder_linear_weight(w, rows)
+        out["oneDNN prepacked"] = lambda: torch.ops.mkldnn._linear_pointwise(x, prepacked, b, "none", [], "")
+    except RuntimeError as err:
+        out["oneDNN prepacked"] = f"not on this CPU ({str(err).split(':')[0]})"
+    if compile_template:
+        linear = torch.nn.Linear(w.shape[1], w.shape[0]).to(x.dtype).eval()
+        with torch.no_grad():
+            linear.weight.copy_(w)
+            linear.bias.copy_(b)
+        # Set, not patched: Dynamo guards on Inductor's config, so a call outside a patch would recompile
+        # without freezing, where the template has no constant weights to pack and refuses.
+        for key, value in {"freezing": True, "max_autotune": True, "max_autotune_gemm_backends": "CPP",
+                           "autotune_num_choices_displayed": 0}.items():
+            setattr(torch._inductor.config, key, value)
+        torch._dynamo.reset()
+        fn = torch.compile(linear, dynamic=False)
+        try:
+            with torch.no_grad():
+                fn(x)
+            out["Inductor C++ template"] = lambda: fn(x)
+        except Exception as err:  # a backend that does not compile here is a result too
+            out["Inductor C++ template"] = f"did not compile ({type(err).__name__})"
+    return out
+
+
+def cube_gflops(dtype, rounds) -> float:
+    a, b = torch.randn(1024, 1024).to(dtype), torch.randn(1024, 1024).to(dtype)
+    us = per_call_us(lambda: a @ b, rounds, calls=5)
+    return 2 * 1024 ** 3 / us / 1e3
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--rounds", type=int, default=5)
+    args = p.parse_args()
+    shapes = SHAPES[:1] if args.quick else SHAPES
+    rounds = 1 if args.quick else args.rounds
+    dtypes = (torch.float32,) if args.quick else (torch.float32, torch.bfloat16)
+    conditions = [(1, False)] if args.quick else [(1, False), (2, False), (2, True)]
+    g = torch.Generator().manual_seed(0)
+    rows, cube = [], {}
+    with torch.no_grad():
+        for dtype in dtypes:
+            for rows_n, k, n in shapes:
+                x = torch.randn(rows_n, k, generator=g).to(dtype)
+                w = (torch.randn(n, k, generator=g) / k ** 0.5).to(dtype)
+                b = torch.randn(n, generator=g).to(dtype)
+                calls = backends(x, w, b, compile_template=not args.quick)
+                ref = F.linear(x.float(), w.float(), b.float())
+                for threads, load in conditions:
+                    torch.set_num_threads(threads)
+                    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load else None
+                    try:
+                        for name, fn in calls.items():
+                            if isinstance(fn, str):
+                                rows.append((dtype, (rows_n, k, n), threads, load, name, None, fn))
+                                continue
+                            err = (fn().float() - ref).abs().max().item()
+                            us = per_call_us(fn, rounds)
+                            rows.append((dtype, (rows_n, k, n), threads, load, name, us, f"max err {err:.0e}"))
+                            print(rows[-1], flush=True)
+                        key = (dtype, threads, load)
+                        if key not in cube:
+                            cube[key] = cube_gflops(dtype, rounds)
+                    finally:
+                        if busy is not None:
+                            busy.kill()
+                            busy.wait()
+    torch.set_num_threads(2 if not args.quick else 1)
+    lines = ["# The AR step's small GEMMs on each CPU backend\n", header("float32 / bfloat16"),
+             f"- shapes: rows x in -> out of the official size's linear layers at batch 1 (8 targets; 16 rows in the "
+             f"first denoising step); median of {rounds} rounds of 200 calls, in us; GFLOP/s = 2 rows in out / time; "
+             "'busy core': another process spins on one core meanwhile; CPU ISA: " + cpu_isa() + "\n",
+             "| dtype | rows x in -> out | threads | machine | backend | us per call | GFLOP/s | note |",
+             "|---|---|---|---|---|---|---|---|"]
+    for dtype, (m, k, n), threads, load, name, us, note in rows:
+        gf = f"{2 * m * k * n / us / 1e3:.1f}" if us else "-"
+        lines.append(f"| {str(dtype).split('.')[-1]} | {m} x {k} -> {n} | {threads} | {'busy core' if load else 'quiet'} "
+                     f"| {name} | {f'{us:.1f}' if us else '-'} | {gf} | {note} |")
+    lines.append("\n| dtype | threads | machine | 1024-cube matmul GFLOP/s |\n|---|---|---|---|")
+    for (dtype, threads, load), gf in cube.items():
+        lines.append(f"| {str(dtype).split('.')[-1]} | {threads} | {'busy core' if load else 'quiet'} | {gf:.0f} |")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    labels = [f"{str(d).split('.')[-1][:4]} {s[0]}x{s[1]}>{s[2]} {t}t{' busy' if l else ''}"
+              for d, s, t, l, *_ in rows]
+    groups = dict.fromkeys(labels)
+    names = list(dict.fromkeys(r[4] for r in rows))
+    width = 0.8 / len(names)
+    for i, name in enumerate(names):
+        ys = [next((2 * r[1][0] * r[1][1] * r[1][2] / r[5] / 1e3 for r, lab in zip(rows, labels)
+                    if lab == g_ and r[4] == name and r[5]), 0) for g_ in groups]
+        ax.bar([j + i * width for j in range(len(groups))], ys, width, label=name)
+    ax.set_xticks([j + 0.4 for j in range(len(groups))], list(groups), rotation=75, fontsize=5)
+    ax.set_ylabel("GFLOP/s")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    name = "gemm_backends_quick" if args.quick else "gemm_backends"
+    fig.savefig(__import__("pathlib").Path(__file__).resolve().parent / "results" / f"{name}.png", dpi=120)
+    lines.append(f"\n![{name}]({name}.png)\n")
+    write(name, "\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
