@@ -112,3 +112,29 @@ def test_export_keeps_a_users_folder_and_names_a_wrong_observation(tmp_path):
         exported.act({"observation": torch.zeros(1, 2, 4)})
     with pytest.raises(KeyError, match="no observation 'observation'"):
         exported.act({"state": torch.zeros(1, 2, OBS)})
+
+
+def test_export_refuses_a_symlink_and_a_second_export_at_once(tmp_path):
+    import os
+
+    from cdp.folders import _start_time
+
+    policy = make_policy()
+    target = tmp_path / "real"
+    target.mkdir()
+    (tmp_path / "link").symlink_to(target)
+    with pytest.raises(FolderError, match="symbolic link"):
+        policy.export(tmp_path / "link")
+    assert (tmp_path / "link").is_symlink() and list(target.iterdir()) == []
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / ".exported.cdp-lock").write_text(json.dumps(
+            {"pid": live.pid, "host": os.uname().nodename, "started": _start_time(live.pid)}))
+        with pytest.raises(FolderError, match="in use by another cdp process"):
+            policy.export(tmp_path / "exported")
+        assert not (tmp_path / "exported").exists()
+    finally:
+        live.kill()
+        live.wait()
+    policy.export(tmp_path / "exported")
+    assert (tmp_path / "exported" / "export.json").exists() and not (tmp_path / ".exported.cdp-lock").exists()

@@ -33,7 +33,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from . import runtime
-from .folders import FolderError, fsync_dir
+from .folders import FolderError, fsync_dir, run_lock
 
 __all__ = ["export_policy"]
 
@@ -113,6 +113,8 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
     from .actor import CDPActor
 
     folder = Path(folder)
+    if folder.is_symlink():  # replacing it would put a folder where the user's link was
+        raise FolderError(f"export: {folder} is a symbolic link; give the folder it points to, or a new one")
     if folder.exists() and not (folder / "export.json").exists() and any(folder.iterdir()):
         raise FolderError(f"export: {folder} holds files and is not a cdp export (no export.json); give a new "
                           "or an empty folder")
@@ -154,6 +156,13 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
     }
     parent = folder.resolve().parent
     parent.mkdir(parents=True, exist_ok=True)
+    with run_lock(folder, path=parent / f".{folder.name}.cdp-lock"):  # a second export to it at once is refused
+        _write(folder, parent, encode, ar_step, meta, obs, aot)
+    return folder
+
+
+def _write(folder: Path, parent: Path, encode, ar_step, meta: dict, obs: list, aot: bool) -> None:
+    """The folder's files, written beside it and renamed into place (an earlier export moved aside first)."""
     work = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=parent))
     try:
         torch.export.save(encode, str(work / "encode.pt2"))
@@ -183,4 +192,3 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
-    return folder
