@@ -214,9 +214,10 @@ class DiffusionSampler(TensorDictModuleBase):
         compiled step (``loss`` stays eager); ``train()`` drops it, and new
         weights need a new call.
 
-        ``batch_sizes`` compiles at this call, for each batch size, the two
-        graphs a cached AR step runs (the first denoising step with the new
-        history, the later ones), on inputs shaped as :class:`~cdp.CDPActor`
+        ``batch_sizes`` compiles at this call, for each batch size, the
+        graphs an AR step runs (cached: the first denoising step with the
+        new history and the later ones; uncached when the mask's cache is
+        not exact, as the actor then runs), on inputs shaped as :class:`~cdp.CDPActor`
         gives them (``n_tokens`` observation tokens). Every first call of a
         shape logs (``logging``, logger ``cdp.modules.diffusion``) what it
         compiles and how long it took, and a shape past the recompile limit
@@ -260,8 +261,8 @@ class DiffusionSampler(TensorDictModuleBase):
         self._compiled = (compiled, settings)  # not a submodule: the state dict stays as it was
         self._autocast_dtype = dtype if autocast else None
         self._graphs = {}  # shape of a sample call -> the graphs it needs (Dynamo keeps them per code object)
-        for batch in batch_sizes:
-            steady_ar_step(self, batch, use_cache=True, n_tokens=n_tokens)()
+        for batch in batch_sizes:  # the path CDPActor takes by default: cached when the cache is exact
+            steady_ar_step(self, batch, use_cache=self.transformer.cache_exact, n_tokens=n_tokens)()
         return self
 
     def _note_shape(self, key, graphs: int):
