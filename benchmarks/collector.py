@@ -108,7 +108,7 @@ def main():
              "n_valid 8, chunk 4\n",
              "- bound: the frames/s the model's own compute allows, the MLP actor's collector step plus an AR step "
              "(timed alone at batch 4, column `AR ms`) every n_valid steps and an encoding every chunk steps\n",
-             "- state bytes: the actor's state in one collected frame (root and `\"next\"`), measured on the batch\n",
+             "- state bytes: the actor's state in one collected frame (one copy, at the root), measured on the batch\n",
              "| actor | frames/s | vs MLP | vs bound | AR ms | state bytes per frame |", "|---|---|---|---|---|---|"]
     for name, fps, bound, nbytes, ar in rows:
         lines.append(f"| {name} | {fps:.0f} | {fps / base:.0%} | {fps / bound:.0%} | {ar} | {nbytes:,.0f} |")

@@ -101,7 +101,7 @@ def run_robot(folder, hz, steps, threads, aot, load: bool) -> dict:
 def in_process(policy, ar_steps: int, optimized: bool) -> dict:
     """CDPActor's AR steps in this process, on the same kind of observations, eager or optimised."""
     from tensordict import TensorDict
-    from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from cdp import CDPActor
 
@@ -120,7 +120,6 @@ def in_process(policy, ar_steps: int, optimized: bool) -> dict:
             td = actor(td)
             if t >= 2 * n and t % n == 0:
                 times.append((time.perf_counter() - start) * 1e3)
-            td = step_mdp(td, keep_other=True, exclude_action=True)
     return {"ar_p50": statistics.median(times), "ar_p99": percentile(times, 99), "ar_max": max(times)}
 
 

@@ -44,32 +44,35 @@ def collect(env, actor, frames, seed=0, **kwargs):
 
 
 def check_trajectories(data, actor, config):
-    """Per env: state flows, resets clear, replanning follows the env's own queue, actions follow the queue."""
+    """Per env: state flows, resets clear, replanning follows the env's own queue, actions follow the queue.
+
+    A frame holds one copy of the state, the one after its action (the actor writes it in place of the one it
+    read), so the state frame t's step read is frame t - 1's, or zeros after a reset.
+    """
     unnorm = functools.partial(actor.policy.normalizer.unnormalize, "action")
     n_envs, T = data.batch_size
     resets_seen = 0
     for e in range(n_envs):
         d = data[e]
         step = d["cdp", "step"].squeeze(-1)
-        next_step = d["next", "cdp", "step"].squeeze(-1)
         is_init = d["is_init"].squeeze(-1)
         for t in range(T):
+            queue = d["cdp", "action_queue"][t]
             if is_init[t]:
                 resets_seen += t > 0
-                assert step[t] == 0 and not d["cdp", "history_mask"][t].any()
-                assert next_step[t] == 1 and d["next", "cdp", "history_mask"][t].sum() == 1
+                assert step[t] == 1 and d["cdp", "history_mask"][t].sum() == 1
+                replanned = True
+            elif t > 0:
+                assert step[t] == step[t - 1] + 1, (e, t)
+                assert torch.equal(d["cdp", "action_history"][t, :-1], d["cdp", "action_history"][t - 1, 1:])
+                replanned = not torch.equal(queue, d["cdp", "action_queue"][t - 1])
             else:
-                # step_mdp carried the state from the previous frame.
-                for key in ("action_history", "history_mask", "chunk_obs", "action_queue", "step", "kv_cache"):
-                    assert torch.equal(d["cdp", key][t], d["next", "cdp", key][t - 1]), (e, t, key)
-                assert next_step[t] == step[t] + 1
-            queue = d["next", "cdp", "action_queue"][t]
-            replanned = not torch.equal(queue, d["cdp", "action_queue"][t])
-            assert replanned == bool(step[t] % config.n_valid == 0), (e, t)
-            torch.testing.assert_close(d["action"][t], unnorm(queue[step[t] % config.n_valid]))
+                continue  # the state frame 0 read is not in the batch
+            assert replanned == bool((step[t] - 1) % config.n_valid == 0), (e, t)
+            torch.testing.assert_close(d["action"][t], unnorm(queue[(step[t] - 1) % config.n_valid]))
             # The executed action (normalised) enters the history.
-            torch.testing.assert_close(d["next", "cdp", "action_history"][t, -1], queue[step[t] % config.n_valid])
-        assert step.max() < MAX_STEPS[e], "each env ends its episodes at its own length"
+            torch.testing.assert_close(d["cdp", "action_history"][t, -1], queue[(step[t] - 1) % config.n_valid])
+        assert step.max() <= MAX_STEPS[e], "each env ends its episodes at its own length"
     return resets_seen
 
 
@@ -83,14 +86,15 @@ def test_collector_carries_state_per_env(kind, policy, config):
     # Resets are per env: at a frame where env 0 resets, env 2 (another length) carries on.
     init0 = data["is_init"][0].squeeze(-1).nonzero().squeeze(-1)
     t = int(init0[init0 > 0][0])
-    assert data["cdp", "step"][2, t] != 0
+    assert data["cdp", "step"][2, t] != 1
+    assert "cdp" not in data["next"].keys(), "one copy of the state a frame"
 
 
 def test_cached_and_uncached_actors_act_the_same(policy, config):
     a = collect(batched("serial"), CDPActor(policy, use_cache=True), frames=3 * 40)
     b = collect(batched("serial"), CDPActor(policy, use_cache=False), frames=3 * 40)
     assert (a["is_init"].sum() > 6)  # several episode resets inside the run
-    assert (a["cdp", "step"] % config.n_valid == 0).sum() > 12  # and many AR steps
+    assert ((a["cdp", "step"] - 1) % config.n_valid == 0).sum() > 12  # and many AR steps
     torch.testing.assert_close(a["action"], b["action"], atol=1e-5, rtol=0)
     assert "kv_cache" not in b["cdp"].keys()
 
@@ -101,8 +105,9 @@ def test_rollout_without_collector(policy, config):
     env.append_transform(actor.make_tensordict_primer())
     td = env.rollout(20, actor)
     assert td.batch_size == (20,)
-    assert td["next", "cdp", "step"].squeeze(-1).tolist() == list(range(1, 21))
-    assert td["next", "cdp", "history_mask"][-1].all()
+    assert td["cdp", "step"].squeeze(-1).tolist() == list(range(1, 21))
+    assert td["cdp", "history_mask"][-1].all()
+    assert "cdp" not in td["next"].keys()
 
 
 def test_multisync_collector_returns_state_free_data(policy):
@@ -149,11 +154,19 @@ def test_env_mismatch_is_caught_when_actor_meets_env(config):
                                                  Bounded(-1, 1, shape=(1,)), config)
     with pytest.raises(KeyError, match=r"no observation \['pixels'\]"):
         make_pendulum().append_transform(CDPActor(policy_px).make_tensordict_primer()).specs
-    # No primer at all: the actor says what to add.
+    # A step that is not a reset and has lost the state (a tensordict rebuilt by hand): the actor says what to do.
     env = make_pendulum()
-    actor = CDPActor(CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, config))
-    with pytest.raises(KeyError, match="make_tensordict_primer"):
-        actor(env.reset())
+    actor = CDPActor(CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, config).eval())
+    td = env.reset()
+    td["is_init"][:] = False
+    with pytest.raises(KeyError, match=r"state \('cdp', 'action_history'\) is missing .* not a reset.*make_tensordict_primer"):
+        actor(td)
+    # At a reset a missing state is a fresh env's (zeros): the same first action as with the primer's zeros.
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    first = env.reset()
+    primed = first.clone().update(actor.make_tensordict_primer().primers.zero())
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        torch.testing.assert_close(actor(first.clone())["action"], actor(primed)["action"], rtol=0, atol=0)
 
 
 
@@ -166,17 +179,37 @@ def test_state_holds_only_what_the_next_ar_step_reads(policy, config):
     assert specs["chunk_obs"].shape == (nv // c, policy.n_tokens, config.d_model)
     assert CDPActor(policy, use_cache=False).state_specs()["chunk_obs"].shape[0] == L // c
     data = collect(batched("serial"), actor, frames=3 * 20)
-    state = data.select("cdp", ("next", "cdp"))
+    state = data.select("cdp", ("next", "cdp"), strict=False)
     assert state.bytes() / data.numel() == actor.bytes_per_frame()
 
 
-def test_torchrl_compact_obs_still_zeroes_a_policys_next_state(policy):
-    """TorchRL 0.14.1: ``Collector(compact_obs=True)`` drops ("next", state) from each step but re-adds the
-    policy's ("next", ...) out_keys to its buffer, which then stay zeros (and keep their memory). So the
-    actor's state is stored twice a frame; this test fails the day TorchRL fixes it (then recommend it)."""
-    data = collect(batched("serial"), CDPActor(policy), frames=3 * 10, compact_obs=True)
-    assert ("next", "cdp", "step") in data.keys(True)
-    assert (data["next", "cdp", "step"] == 0).all() and (data["cdp", "step"] > 0).any()
+def test_one_copy_of_the_state_a_frame_in_every_collector_and_env_layout(policy, config):
+    """The state lives at the root only, whichever way the envs and collectors are put together: a primer
+    outside a ParallelEnv (the collector's auto-registration) or inside each worker, a MultiSyncCollector,
+    TorchRL's compact_obs, check_env_specs; and the bytes a frame holds are what bytes_per_frame() says."""
+    from torchrl.envs import TransformedEnv, InitTracker
+    from torchrl.envs.utils import check_env_specs
+    actor = CDPActor(policy)
+
+    def with_primer(max_steps):
+        env = make_pendulum(max_steps)
+        env.append_transform(actor.make_tensordict_primer())
+        return env
+
+    check_env_specs(with_primer(9))
+    assert ("next", "cdp", "step") not in with_primer(9).fake_tensordict().keys(True)
+    inside = ParallelEnv(3, [functools.partial(with_primer, m) for m in MAX_STEPS], mp_start_method="fork")
+    layouts = {"inside workers": collect(inside, actor, frames=3 * 30),
+               "compact_obs": collect(batched("serial"), actor, frames=3 * 30, compact_obs=True)}
+    ms = MultiSyncCollector([functools.partial(make_pendulum, m) for m in MAX_STEPS[:2]], actor, frames_per_batch=40,
+                            total_frames=40, auto_register_policy_transforms=True)
+    layouts["multisync"] = next(iter(ms))
+    ms.shutdown()
+    for name, data in layouts.items():
+        assert "cdp" not in data["next"].keys(), name
+        assert data.select("cdp").bytes() / data.numel() == actor.bytes_per_frame(), name
+        if name != "multisync":  # (its batch is split across workers differently)
+            assert check_trajectories(data, actor, config) >= 3, name
 
 
 def test_state_is_kept_in_the_dtype_the_step_computes_in(policy, config):
@@ -191,7 +224,7 @@ def test_state_is_kept_in_the_dtype_the_step_computes_in(policy, config):
     assert actor.bytes_per_frame() < 0.6 * fp32.bytes_per_frame()
     a = collect(SerialEnv(2, [make_pendulum] * 2), actor, frames=2 * 12)
     b = collect(SerialEnv(2, [make_pendulum] * 2), fp32, frames=2 * 12)
-    assert a["next", "cdp", "kv_cache"].dtype == torch.bfloat16
-    assert a["next", "cdp", "kv_cache"][:, -1].abs().sum() > 0  # written after the AR steps
+    assert a["cdp", "kv_cache"].dtype == torch.bfloat16
+    assert a["cdp", "kv_cache"][:, -1].abs().sum() > 0  # written after the AR steps
     # Same noise, history and observations: a bf16 cache moves the actions by bf16 rounding only.
     torch.testing.assert_close(a["action"], b["action"], atol=0.05, rtol=0)

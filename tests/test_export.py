@@ -7,7 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from cdp import CDPActor, CDPConfig, CausalDiffusionPolicy
 from cdp.cli import main
@@ -41,7 +41,7 @@ def actor_actions(policy, obs, resets, batch=1):
             td.update({"observation": obs[t], "is_init": torch.full((batch, 1), t in resets)})
             td = actor(td)
             out.append(td["action"].clone())
-            td = step_mdp(td, keep_other=True, exclude_action=True)
+            # the actor wrote its new state at the root, where the next step reads it
     return torch.stack(out)                                                   # (T, B, A)
 
 

@@ -169,7 +169,7 @@ def test_a_full_causal_cache_is_stale_and_cta_is_exact(small_config):
                     td.update({"observation": obs[t], "is_init": torch.tensor([t == 0])})
                     td = actor(td)
                     actions.append(td["action"])
-                    td = td["next"].clone()
+                    # the actor wrote its new state at the root, where the next step reads it
             runs.append(torch.stack(actions))
         gap = (runs[0] - runs[1]).abs().max().item()
         assert (gap < 1e-5) if exact else (gap > 1e-4), (mask, gap)
@@ -188,7 +188,6 @@ def test_deterministic_mode_repeats_actions_and_random_mode_samples(small_config
             td.update({"observation": obs[t], "is_init": torch.tensor([t == 0])})
             td = actor(td)
             out.append(td["action"])
-            td = td["next"].clone()
         return torch.stack(out)
 
     with set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -1,9 +1,16 @@
 """CDPActor: the stateful actor that runs a CausalDiffusionPolicy in TorchRL envs and collectors.
 
-Like TorchRL's ``LSTMModule``, the actor reads its state at the root of the
-tensordict and writes the new state under ``"next"``; ``step_mdp`` carries
-it to the next step, ``make_tensordict_primer()`` gives the env the specs and
-zeros for it, and ``InitTracker``'s ``"is_init"`` says which envs were reset.
+The actor reads its state at the root of the tensordict and writes the new
+state back to the root, in place of the one it read; ``step_mdp`` carries the
+root on to the next step, ``make_tensordict_primer()`` gives the env the specs
+and zeros for it, and ``InitTracker``'s ``"is_init"`` says which envs were
+reset. Unlike TorchRL's ``LSTMModule`` (read the root, write ``"next"``) a
+collected frame so holds one copy of the state, not two: at the default size
+the state is the largest thing a frame holds. The primer registers it as an
+env *state* (an input, at the root) and not as an observation, so the specs,
+``fake_tensordict()``, collectors' buffers and ``check_env_specs`` all expect
+it at the root only. The state a frame holds is the one *after* its action:
+frame ``t``'s ``("cdp", "step")`` is ``t + 1`` steps since the reset.
 
 Why not ``MultiStepActorWrapper``? It replays a chunk of actions, but keeps
 nothing else: the executed actions, each chunk's observation tokens and the
@@ -24,8 +31,7 @@ The state holds only what the next AR step reads (see ``docs/design.md``,
 "Actor state"): the K/V of the ``L - n_valid`` history slots that stay in
 the window, and the observation tokens of the chunks not cached yet, both
 in the dtype the step computes in. At the default size that is ~100 KB an
-env in bfloat16 (~200 KB in float32); a collected frame holds it twice, at
-the root and under ``"next"``.
+env in bfloat16 (~200 KB in float32), once per collected frame.
 """
 from __future__ import annotations
 
@@ -45,7 +51,7 @@ STATE_KEYS = ("action_history", "history_mask", "chunk_obs", "kv_cache", "action
 
 
 def exclude_state(tensordict: TensorDictBase) -> TensorDictBase:
-    """The tensordict without the actor's ``"cdp"`` state, at the root and under ``"next"``.
+    """The tensordict without the actor's ``"cdp"`` state (at the root, and under ``"next"`` if a step put one there).
 
     Use it as a replay buffer transform or a collector ``postproc``; keep
     the state by not applying it.
@@ -54,7 +60,13 @@ def exclude_state(tensordict: TensorDictBase) -> TensorDictBase:
 
 
 class _CDPPrimer(TensorDictPrimer):
-    """A primer that also checks, when it is attached to an env, that the env fits the policy."""
+    """A primer for a state that lives at the root only; it also checks that the env fits the policy.
+
+    ``TensorDictPrimer`` registers its keys as observations and as states, and
+    copies them from the root to ``"next"`` at every step, which is one copy
+    too many for CDPActor (it writes its new state at the root): here they
+    are states only, and a step leaves ``"next"`` alone.
+    """
 
     def __init__(self, primers, policy_keys, obs_shapes, obs_frames, action_dim, **kwargs):
         super().__init__(primers, **kwargs)
@@ -76,6 +88,12 @@ class _CDPPrimer(TensorDictPrimer):
                                  f"the policy expects {list(self._obs_shapes[key])}")
         return super().transform_output_spec(output_spec)
 
+    def transform_observation_spec(self, observation_spec):
+        return observation_spec  # the state is not an observation: "next" never holds it
+
+    def _step(self, tensordict, next_tensordict):
+        return next_tensordict  # no root -> "next" copy: step_mdp keeps the root's state
+
     def _inv_call(self, tensordict):
         # The env never reads the actor's state: keep it out of the step the base env takes. A batched env
         # indexes every key of its input once per worker, and with the state's keys that cost 40 % of a
@@ -93,7 +111,11 @@ class _CDPPrimer(TensorDictPrimer):
         dim = action_spec["action"].shape[-1]
         if dim != self._action_dim:
             raise ValueError(f"CDPActor: the env's 'action' has {dim} dims, the policy acts in {self._action_dim}")
-        return super().transform_input_spec(input_spec)
+        state = input_spec["full_state_spec"]
+        if state is None:
+            state = Composite(shape=input_spec.shape, device=input_spec.device)
+        input_spec["full_state_spec"] = TensorDictPrimer.transform_observation_spec(self, state)
+        return input_spec
 
 
 class CDPActor(TensorDictModuleBase):
@@ -146,7 +168,7 @@ class CDPActor(TensorDictModuleBase):
         >>> td.update({"observation": torch.randn(2, 5), "is_init": torch.ones(1, dtype=torch.bool)})
         TensorDict(...)
         >>> td = actor(td)
-        >>> td["action"].shape, td["next", "cdp", "step"]
+        >>> td["action"].shape, td["cdp", "step"]   # the new state, in place of the one read
         (torch.Size([3]), tensor([1]))
     """
 
@@ -167,7 +189,7 @@ class CDPActor(TensorDictModuleBase):
         self.n_new = min(cfg.n_valid, cfg.history) if use_cache else cfg.history
         state = [("cdp", k) for k in self.state_keys]
         self.in_keys = [*policy.obs_keys, *state, "is_init"]
-        self.out_keys = ["action", *[("next", *k) for k in state]]
+        self.out_keys = ["action", *state]
         self._warned_train = False
         # Checked at every step: plain shapes, not specs, which cost more to build than the step's bookkeeping.
         self._state_shapes = {k: tuple(spec.shape) for k, spec in self.state_specs().items()}
@@ -204,8 +226,8 @@ class CDPActor(TensorDictModuleBase):
                           self.policy.action_dim, expand_specs=True)
 
     def bytes_per_frame(self) -> int:
-        """Bytes of ``"cdp"`` state one collected frame holds, at the root and under ``"next"``."""
-        return 2 * sum(s.shape.numel() * s.dtype.itemsize for s in self.state_specs().values())
+        """Bytes of ``"cdp"`` state one collected frame holds (one copy, at the root)."""
+        return sum(s.shape.numel() * s.dtype.itemsize for s in self.state_specs().values())
 
     # -- stepping ------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -263,7 +285,7 @@ class CDPActor(TensorDictModuleBase):
         out = flat.empty()
         out.set("action", action.to(flat.device) if flat.device is not None else action)
         for key, value in new.items():
-            out.set(("next", "cdp", key), value)
+            out.set(("cdp", key), value)
         out = out.reshape(batch) if len(batch) != 1 else out
         return tensordict.update(out)
 
@@ -306,24 +328,30 @@ class CDPActor(TensorDictModuleBase):
                                  "nothing was written to the actor's state")
 
     def _read_state(self, flat: TensorDictBase, B: int, dev) -> dict:
-        state = {}
+        is_init = flat.get("is_init", None)
+        if is_init is None:
+            raise KeyError("CDPActor: 'is_init' is missing; append torchrl.envs.InitTracker() to the env")
+        reset = is_init.to(dev).reshape(B)
+        state, specs = {}, None
         for key, shape in self._state_shapes.items():
             value = flat.get(("cdp", key), None)
             if value is None:
-                raise KeyError(
-                    f"CDPActor: state ('cdp', {key!r}) is missing from the tensordict. Append "
-                    "actor.make_tensordict_primer() and InitTracker() to the env (or pass "
-                    "auto_register_policy_transforms=True to the collector)."
-                )
+                if not bool(reset.all()):
+                    raise KeyError(
+                        f"CDPActor: state ('cdp', {key!r}) is missing from the tensordict of a step that is not a "
+                        "reset. The actor writes its state at the root and step_mdp carries it on: pass the "
+                        "tensordict env.step / step_mdp returned, and append actor.make_tensordict_primer() and "
+                        "InitTracker() to the env (or pass auto_register_policy_transforms=True to the collector)."
+                    )
+                # A fresh env's state: what the primer gives at reset. A batched env whose workers hold the
+                # primer returns observations only from reset, so its first tensordict has no state.
+                specs = specs or self.state_specs()
+                value = specs[key].zero((B,)).to(dev)
             value = value.to(dev)
             if tuple(value.shape[1:]) != shape:
                 raise ValueError(f"CDPActor: state ('cdp', {key!r}) has shape {list(value.shape[1:])} per env, "
                                  f"expected {list(shape)}")
             state[key] = value
-        is_init = flat.get("is_init", None)
-        if is_init is None:
-            raise KeyError("CDPActor: 'is_init' is missing; append torchrl.envs.InitTracker() to the env")
-        reset = is_init.to(dev).reshape(B)
         if reset.any():
             for key, value in state.items():
                 state[key] = value.masked_fill(reset.view((B,) + (1,) * (value.dim() - 1)), 0)
