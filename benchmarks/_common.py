@@ -88,3 +88,17 @@ def write(name: str, text: str) -> Path:
     path.write_text(text)
     print(text)
     return path
+
+
+def optimize(module, *args, **kwargs):
+    """``module.optimize_for_inference(...)`` at the thread count the benchmark set (``threads=None``).
+
+    ``optimize_for_inference`` picks torch's thread count by measurement by default; a benchmark
+    that sets the count itself keeps it. (A ``--ref`` commit's code may predate the argument.)
+    """
+    import inspect
+
+    if "threads" in inspect.signature(module.optimize_for_inference).parameters:
+        kwargs.setdefault("threads", None)
+    return module.optimize_for_inference(*args, **kwargs)
+

@@ -22,6 +22,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import SerialEnv
 
 from _common import header, save_bars, time_ms, write
+from _common import optimize as optimize_fixed
 from cdp import CDPActor, CDPConfig, CausalDiffusionPolicy
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -95,7 +96,7 @@ def main():
             torch.manual_seed(0)
             policy = CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, cfg).eval()
             if optimize is not None:
-                policy.optimize_for_inference(optimize)
+                optimize_fixed(policy, optimize)
             actor = CDPActor(policy)  # after optimize_for_inference: the state takes the step's dtype
             ar_ms, enc_ms = model_ms(policy, actor)  # also compiles the batch-4 step before the collector runs
             bound = N_ENVS / (step_ms + ar_ms / cfg.n_valid + enc_ms / cfg.chunk) * 1e3

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from _common import RESULTS, header, write
+from _common import RESULTS, header, optimize, write
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -51,7 +51,7 @@ def sample_call(pkg, B, L, dtype, compiled, cached, size):
     torch.manual_seed(0)
     sampler = pkg.modules.DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
     if compiled:
-        sampler.optimize_for_inference()
+        optimize(sampler)
     g = torch.Generator().manual_seed(0)
     D, T = cfg.d_model, 2
     args = (torch.randn(B, T, D, generator=g).to(dtype), torch.randn(B, L, 4, generator=g).to(dtype),

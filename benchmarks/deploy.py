@@ -9,7 +9,8 @@ simulated robot (a point mass driven by the actions), acts, applies the action a
 Every act call is timed; AR steps (every n_valid-th call) and queue pops are reported apart, with the ticks
 whose call overran the period. Each condition runs with 1 and 2 torch threads, on a quiet machine and with
 another process busy on one core (the case a robot computer is in: drivers and middleware never idle).
-Beside it, the in-process step: CDPActor's AR step eager and after ``optimize_for_inference``.
+Beside it, the in-process step: CDPActor's AR step eager, and after ``optimize_for_inference`` (torch threads chosen
+by measurement at the call), quiet and with the busy core.
 Writes results/deploy.md and deploy.png (``_quick`` with ``--quick``). Output folders go to
 ``benchmarks/outputs/deploy`` (ignored).
 """
@@ -98,28 +99,31 @@ def run_robot(folder, hz, steps, threads, aot, load: bool) -> dict:
             "pop_p50": statistics.median(pop), "late": result["late"], "ticks": len(result["times"]), "ar_times": ar}
 
 
-def in_process(policy, ar_steps: int, optimized: bool) -> dict:
-    """CDPActor's AR steps in this process, on the same kind of observations, eager or optimised."""
-    from tensordict import TensorDict
+def in_process(policy, ar_steps: int, load: bool = False) -> dict:
+    """CDPActor's AR steps in this process on the same kind of observations, with ``policy`` as it is."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from cdp import CDPActor
 
-    if optimized:
-        policy.optimize_for_inference()
     actor = CDPActor(policy)
     td = actor.make_tensordict_primer().primers.zero().expand(1).clone()
     key = policy.obs_keys[0]
     shape = (1, policy.config.obs_frames, *policy.obs_shapes[key])
     n = policy.config.n_valid
     times = []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for t in range((ar_steps + 2) * n):  # the first two AR steps compile / allocate: not timed
-            td.update({key: torch.zeros(shape), "is_init": torch.tensor([[t == 0]])})
-            start = time.perf_counter()
-            td = actor(td)
-            if t >= 2 * n and t % n == 0:
-                times.append((time.perf_counter() - start) * 1e3)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load else None
+    try:
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            for t in range((ar_steps + 2) * n):  # the first two AR steps compile / allocate: not timed
+                td.update({key: torch.zeros(shape), "is_init": torch.tensor([[t == 0]])})
+                start = time.perf_counter()
+                td = actor(td)  # the new state is at the root, where the next call reads it
+                if t >= 2 * n and t % n == 0:
+                    times.append((time.perf_counter() - start) * 1e3)
+    finally:
+        if busy is not None:
+            busy.kill()
+            busy.wait()
     return {"ar_p50": statistics.median(times), "ar_p99": percentile(times, 99), "ar_max": max(times)}
 
 
@@ -160,11 +164,17 @@ def main():
                 print(rows[-1][:3], {k: v for k, v in r.items() if k != "ar_times"}, flush=True)
     local = []
     threads_before = torch.get_num_threads()
-    for optimized in ((False,) if args.quick else (False, True)):
-        torch.set_num_threads(2 if not args.quick else 1)
-        local.append(("in process, " + ("optimize_for_inference" if optimized else "eager"), torch.get_num_threads(),
-                      in_process(policy, max(8, steps // policy.config.n_valid), optimized)))
-        print(local[-1], flush=True)
+    ar_steps = max(8, steps // policy.config.n_valid)
+    torch.set_num_threads(2 if not args.quick else 1)
+    local.append(("in process, eager", torch.get_num_threads(), "quiet", in_process(policy, ar_steps)))
+    print(local[-1], flush=True)
+    if not args.quick:
+        # What a user gets: the thread count chosen by measurement at the call (threads="auto").
+        policy.optimize_for_inference(batch_sizes=(1,))
+        for load in ((False,) if args.no_load else (False, True)):
+            local.append(("in process, optimize_for_inference (threads chosen)", torch.get_num_threads(),
+                          "busy core" if load else "quiet", in_process(policy, ar_steps, load)))
+            print(local[-1], flush=True)
     torch.set_num_threads(threads_before)
     cfg = policy.config
     lines = ["# The exported policy at a fixed control rate\n", header(),
@@ -180,12 +190,12 @@ def main():
     for name, threads, machine, r in rows:
         lines.append(f"| {name} | {threads} | {machine} | {r['ar_p50']:.1f} | {r['ar_p99']:.1f} | {r['ar_max']:.1f} | "
                      f"{r['pop_p50']:.2f} | {r['late']} / {r['ticks']} |")
-    for name, threads, r in local:
-        lines.append(f"| {name} | {threads} | quiet | {r['ar_p50']:.1f} | {r['ar_p99']:.1f} | {r['ar_max']:.1f} | - | - |")
+    for name, threads, machine, r in local:
+        lines.append(f"| {name} | {threads} | {machine} | {r['ar_p50']:.1f} | {r['ar_p99']:.1f} | {r['ar_max']:.1f} | - | - |")
     lines.append("")
-    for step_name in dict.fromkeys(n for n, *_ in rows):
-        quiet = [r for n, t, m, r in rows if n == step_name and m == "quiet"]
-        loaded = [(t, r) for n, t, m, r in rows if n == step_name and m == "busy core"]
+    for step_name in dict.fromkeys(n for n, *_ in rows + local):
+        quiet = [r for n, t, m, r in rows + local if n == step_name and m == "quiet"]
+        loaded = [(t, r) for n, t, m, r in rows + local if n == step_name and m == "busy core"]
         if quiet and loaded:
             best = min(r["ar_p50"] for r in quiet)
             for t, r in loaded:

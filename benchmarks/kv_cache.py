@@ -10,7 +10,7 @@ import argparse
 
 import torch
 
-from _common import RESULTS, fmt, header, time_ms, write
+from _common import RESULTS, fmt, header, optimize, time_ms, write
 from cdp import CDPConfig
 from cdp.modules import DiffusionSampler, steady_ar_step
 
@@ -25,7 +25,7 @@ def measure(cfg, B, rounds, iters, optimized=False, dtype=torch.float32):
     torch.manual_seed(0)
     sampler = DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
     if optimized:
-        sampler.optimize_for_inference()
+        optimize(sampler)
     cached = time_ms(steady_ar_step(sampler, B, True, dtype=dtype), rounds, iters)
     uncached = time_ms(steady_ar_step(sampler, B, False, dtype=dtype), rounds, iters)
     return cached, uncached

@@ -11,7 +11,7 @@ import argparse
 
 import torch
 
-from _common import fmt, header, save_bars, time_ms, write
+from _common import fmt, header, optimize, save_bars, time_ms, write
 from cdp import CDPConfig
 from cdp.modules import DiffusionSampler
 from cdp.modules import steady_ar_step
@@ -32,7 +32,7 @@ def main():
                 torch.manual_seed(0)
                 sampler = DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
                 if compiled:
-                    sampler.optimize_for_inference()
+                    optimize(sampler)
                 run = steady_ar_step(sampler, 1, use_cache=True, dtype=dtype)
                 try:
                     t = time_ms(run, rounds, iters, warmup=5 if compiled else 2)

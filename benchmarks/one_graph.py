@@ -17,7 +17,7 @@ import types
 
 import torch
 
-from _common import header, save_bars, write
+from _common import header, optimize, save_bars, write
 from cdp import CDPConfig
 from cdp.modules import DiffusionSampler
 from cdp.modules.diffusion import _identity_guards
@@ -64,7 +64,7 @@ def variant(cfg, dtype, kind, cpp):
     torch.manual_seed(0)
     sampler = DiffusionSampler(action_dim=4, config=cfg).eval()
     if kind != "eager":
-        sampler.optimize_for_inference(None if dtype == torch.float32 else dtype)
+        optimize(sampler, None if dtype == torch.float32 else dtype)
     run = steady_ar_step(sampler, 1, use_cache=True)
     env = run.inputs  # steady_ar_step's tensors, so every variant is called on the same ones
     if kind == "one graph":

@@ -8,6 +8,16 @@ import torch
 from cdp import CDPConfig
 
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+THREADS = torch.get_num_threads()
+
+
+@pytest.fixture(autouse=True)
+def _same_threads_for_every_test():
+    """optimize_for_inference() sets torch's thread count by measurement: a test that calls it must not
+    change the count every later test runs at."""
+    yield
+    if torch.get_num_threads() != THREADS:
+        torch.set_num_threads(THREADS)
 
 
 @pytest.fixture

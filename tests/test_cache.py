@@ -209,3 +209,35 @@ def test_optimize_for_inference_compiles_at_the_call_and_says_when_a_shape_runs_
     with torch._dynamo.config.patch(recompile_limit=3), pytest.warns(UserWarning, match="past Dynamo's recompile"):
         got, _ = steady_ar_step(sampler, 3)()
     torch.testing.assert_close(got, eager[3], atol=1e-4, rtol=0)
+
+
+def test_threads_are_chosen_by_measurement_fewest_within_ten_percent():
+    """choose_threads times the step at 1, 2, ... threads and takes the fewest within 10 % of the fastest;
+    optimize_for_inference sets torch's thread count from it (or as asked) and leaves it with threads=None."""
+    import time as _time
+    from cdp.modules import choose_threads
+    before = torch.get_num_threads()
+
+    def step_taking(ms_by_threads):
+        return lambda: _time.sleep(ms_by_threads[torch.get_num_threads()] / 1e3)
+
+    try:
+        assert choose_threads(step_taking({1: 20, 2: 19}), most=2) == 1, "a second thread within 10 %: one"
+        assert choose_threads(step_taking({1: 20, 2: 8}), most=2) == 2, "a second thread 2.5x faster: two"
+        assert choose_threads(step_taking({1: 20, 2: 8, 3: 30}), most=3) == 2  # candidates 1, 2, 3
+        assert torch.get_num_threads() == before, "choose_threads leaves the count as it found it"
+        cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, cyclic_period=16,
+                        num_inference_steps=2)
+        sampler = DiffusionSampler(action_dim=3, config=cfg).eval()
+        torch.set_num_threads(2)
+        sampler.optimize_for_inference(threads=None)
+        assert torch.get_num_threads() == 2
+        sampler.optimize_for_inference(threads=1)
+        assert torch.get_num_threads() == 1
+        torch.set_num_threads(2)
+        sampler.optimize_for_inference()  # "auto": measured, one of the candidates
+        assert torch.get_num_threads() in (1, 2)
+        with pytest.raises(ValueError, match="threads must be 'auto', None or a count >= 1, got 'fast'"):
+            sampler.optimize_for_inference(threads="fast")
+    finally:
+        torch.set_num_threads(before)

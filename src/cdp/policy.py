@@ -146,7 +146,8 @@ class CausalDiffusionPolicy(TensorDictSequential):
     def sampler(self) -> DiffusionSampler:
         return self.module[1]
 
-    def optimize_for_inference(self, dtype: torch.dtype | None = None, batch_sizes=()) -> "CausalDiffusionPolicy":
+    def optimize_for_inference(self, dtype: torch.dtype | None = None, batch_sizes=(),
+                               threads: int | str | None = "auto") -> "CausalDiffusionPolicy":
         """Compile the denoising step with the weights frozen in (see :meth:`DiffusionSampler.optimize_for_inference`).
 
         For deployment and evaluation, after training: about 1.5x faster
@@ -158,10 +159,13 @@ class CausalDiffusionPolicy(TensorDictSequential):
         step, or at this call for the ``batch_sizes`` given (``(1,)`` for one
         robot, the number of envs for a collector in lockstep); each compile
         is logged with its time, and a shape past Dynamo's recompile limit
-        warns that it runs eager.
+        warns that it runs eager. On a CPU torch's (process-wide) thread count
+        is set to the fewest threads within 10 % of the fastest AR step,
+        measured at this call (``threads=None`` keeps it, an int sets it),
+        and bfloat16 GEMM kernels are autotuned.
         """
         self.eval()
-        self.sampler.optimize_for_inference(dtype, batch_sizes=batch_sizes, n_tokens=self.n_tokens)
+        self.sampler.optimize_for_inference(dtype, batch_sizes=batch_sizes, n_tokens=self.n_tokens, threads=threads)
         return self
 
     @property

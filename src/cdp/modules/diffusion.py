@@ -27,7 +27,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from .transformer import CausalActionTransformer
 
-__all__ = ["NoiseSchedule", "DiffusionSampler", "initial_noise", "steady_ar_step"]
+__all__ = ["NoiseSchedule", "DiffusionSampler", "choose_threads", "initial_noise", "steady_ar_step"]
 
 log = logging.getLogger(__name__)
 
@@ -184,8 +184,8 @@ class DiffusionSampler(TensorDictModuleBase):
             return self._autocast_dtype
         return self.transformer.action_in.weight.dtype
 
-    def optimize_for_inference(self, dtype: torch.dtype | None = None, batch_sizes=(), n_tokens: int = 2
-                               ) -> "DiffusionSampler":
+    def optimize_for_inference(self, dtype: torch.dtype | None = None, batch_sizes=(), n_tokens: int = 2,
+                               threads: int | str | None = "auto") -> "DiffusionSampler":
         """Compile the denoising step for sampling, with the weights frozen in (Inductor ``freezing``).
 
         Freezing turns the weights into constants, so Inductor prepacks them
@@ -196,12 +196,30 @@ class DiffusionSampler(TensorDictModuleBase):
         module, its state dict and every tensor in and out stay as they are:
         the step is traced under autocast, and freezing folds the weights'
         casts, so the graph holds bfloat16 weights. (A module already cast to
-        bfloat16 takes the same path.) In low precision on a CPU the linear
-        layers are also autotuned against Inductor's C++ GEMM template
-        (``max_autotune``): at a few rows oneDNN's bfloat16 linear has a
-        fixed cost of ~30 us a call, the template's AMX micro-kernel 4-15 us,
-        which makes the AR step 1.5x faster than float32's (float32 keeps
-        MKL, which the template does not beat). On a CPU the graph runs
+        bfloat16 takes the same path.)
+
+        Kernels and threads are chosen on this machine, by measurement. In
+        low precision on a CPU every linear layer is autotuned at the call
+        (Inductor's ``max_autotune``): each GEMM shape is timed on oneDNN and
+        on Inductor's C++ GEMM template and the faster is compiled in
+        (Inductor caches the timings on disk). At a few rows oneDNN's
+        bfloat16 linear has a fixed cost of ~30 us a call, the template's AMX
+        micro-kernel 4-15 us, so on an AMX CPU bfloat16 steps ran 1.5x faster
+        than float32's; on an AVX2-only CPU bfloat16 ran slower whatever the
+        kernel (``benchmarks/results/gemm_backends.md``). Float32 keeps MKL
+        with packed weights without timing it at the call: it was the
+        fastest float32 kernel at every GEMM shape of the step on 1 thread on
+        both CPUs measured (AMX and AVX2), and autotuning float32 too
+        doubled the compile time for no choice that changed.
+        ``threads="auto"`` (the default, on a CPU) times the eager AR step at
+        1, 2, 4, ... up to ``torch.get_num_threads()`` threads, before
+        compiling (compiled kernels keep the thread count they were built
+        for), and calls ``torch.set_num_threads`` with the fewest threads
+        within 10 % of the fastest: at batch 1 a second thread bought 0-8 %
+        on 2 cores, and made the step 5x slower whenever another process
+        held a core (``benchmarks/results/deploy.md``). Torch's thread count
+        is the process's: ``threads=None`` leaves it as it is, an ``int``
+        sets it. On a CPU the graph runs
         through Inductor's C++ wrapper (no Python between kernels). Each
         denoising step is one call of the compiled graph: all K steps in
         one graph gave 0-6 % more for 3-6x the compile time
@@ -226,6 +244,8 @@ class DiffusionSampler(TensorDictModuleBase):
         """
         if dtype not in (None, torch.float32, torch.bfloat16, torch.float16):
             raise ValueError(f"optimize_for_inference: dtype must be float32, bfloat16 or float16, got {dtype}")
+        if not (threads in (None, "auto") or (isinstance(threads, int) and not isinstance(threads, bool) and threads >= 1)):
+            raise ValueError(f"optimize_for_inference: threads must be 'auto', None or a count >= 1, got {threads!r}")
         self.eval()
         # Dynamo keeps its graphs, and counts them against the recompile limit, per code object: with the
         # class's own ``_denoise`` every optimised sampler in a process shared 8 graphs, and the third or so
@@ -248,6 +268,15 @@ class DiffusionSampler(TensorDictModuleBase):
                                                 for p in self.parameters())):
             inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN",
                             autotune_num_choices_displayed=0, max_autotune_report_choices_stats=False)
+        if device == "cpu":
+            if threads == "auto":
+                self._compiled = None  # time the eager step
+                threads = choose_threads(steady_ar_step(self, batch_sizes[0] if batch_sizes else 1,
+                                                        use_cache=self.transformer.cache_exact, n_tokens=n_tokens))
+            if threads is not None:
+                torch.set_num_threads(int(threads))
+        elif threads not in (None, "auto"):
+            raise ValueError(f"optimize_for_inference: threads={threads!r} is for a CPU step; this one runs on {device}")
 
         @contextlib.contextmanager
         def settings():
@@ -415,6 +444,46 @@ class DiffusionSampler(TensorDictModuleBase):
         targets, _ = self.sample(flat, history, mask, chunk_obs, step)
         tensordict.set(self.out_keys[0], targets.reshape(*batch, *targets.shape[1:]))
         return tensordict
+
+
+def choose_threads(run, tolerance: float = 0.1, rounds: int = 3, most: int | None = None) -> int:
+    """The fewest torch threads within ``tolerance`` of the fastest for ``run`` (a callable: one AR step).
+
+    Times ``run`` at 1, 2, 4, ... up to ``most`` (default: ``torch.get_num_threads()``)
+    threads, in interleaved rounds (the best of two calls a round, median over
+    rounds), logs the timings and leaves torch's thread count as it found it.
+    Fewer threads win ties because a small GEMM split over threads waits for
+    the slowest of them: with another process on one core, two threads made
+    the AR step 5x slower, one thread 1.1x (``benchmarks/results/deploy.md``).
+
+    Example:
+        >>> import torch
+        >>> choose_threads(lambda: torch.randn(64, 64) @ torch.randn(64, 64), most=1)
+        1
+    """
+    most = torch.get_num_threads() if most is None else most
+    candidates = sorted({min(2 ** i, most) for i in range(most.bit_length() + 1)})
+    before = torch.get_num_threads()
+    times = {n: [] for n in candidates}
+    try:
+        for _ in range(rounds):
+            for n in candidates:
+                torch.set_num_threads(n)
+                run()  # a warm-up at this count (thread pools, caches)
+                best = math.inf
+                for _ in range(2):
+                    start = time.perf_counter()
+                    run()
+                    best = min(best, time.perf_counter() - start)
+                times[n].append(best)
+    finally:
+        torch.set_num_threads(before)
+    median = {n: sorted(t)[len(t) // 2] * 1e3 for n, t in times.items()}
+    fastest = min(median.values())
+    chosen = min(n for n, t in median.items() if t <= (1 + tolerance) * fastest)
+    log.info("optimize_for_inference: %d thread(s) chosen; AR step ms by threads: %s", chosen,
+             ", ".join(f"{n}: {t:.1f}" for n, t in median.items()))
+    return chosen
 
 
 def steady_ar_step(sampler: DiffusionSampler, batch: int = 1, use_cache: bool = True, n_tokens: int = 2,
