@@ -49,21 +49,22 @@ def sample_call(pkg, B, L, dtype, compiled, cached, size):
     cfg = pkg.CDPConfig(history=L, chunk=4, n_valid=8, n_redundant=4, n_heads=4, cyclic_period=max(32, L + 12),
                         dropout=0.0, **size)
     torch.manual_seed(0)
-    sampler = pkg.modules.DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
+    # bfloat16 is the users' one path: optimize_for_inference(torch.bfloat16) on the float32 module, float32 in.
+    sampler = pkg.modules.DiffusionSampler(action_dim=4, config=cfg).eval()
     if compiled:
-        optimize(sampler)
+        optimize(sampler, None if dtype == torch.float32 else dtype)
     g = torch.Generator().manual_seed(0)
     D, T = cfg.d_model, 2
-    args = (torch.randn(B, T, D, generator=g).to(dtype), torch.randn(B, L, 4, generator=g).to(dtype),
-            torch.ones(B, L, dtype=torch.bool), torch.randn(B, cfg.n_chunks, T, D, generator=g).to(dtype),
+    args = (torch.randn(B, T, D, generator=g), torch.randn(B, L, 4, generator=g),
+            torch.ones(B, L, dtype=torch.bool), torch.randn(B, cfg.n_chunks, T, D, generator=g),
             torch.full((B,), 1000, dtype=torch.long))
-    noise = torch.randn(B, cfg.horizon, 4, generator=g).to(dtype)
+    noise = torch.randn(B, cfg.horizon, 4, generator=g)
     past = None
     if cached and L:
         past = torch.randn(B, cfg.n_layers, 2, cfg.n_heads, L - min(cfg.n_valid, L), cfg.d_head, generator=g).to(dtype)
 
     def run():
-        with torch.inference_mode():
+        with torch.no_grad():  # as the actor runs it (Dynamo guards on the grad mode)
             return sampler.sample(*args, noise=noise, past_kv=past)[0]
 
     return run
@@ -118,10 +119,9 @@ def main():
     size = dict(d_model=32, n_layers=2) if args.quick else dict(d_model=256, n_layers=8)
     rounds, iters = (2, 2) if args.quick else (args.rounds, 10)
     rows = []
-    settings = [("CDP L=20 cached", 1, 20, dtype, compiled) for dtype in (torch.float32, torch.bfloat16)
-                for compiled in ((False,) if args.quick else (False, True))]
-    settings += [("DP L=0", 1, 0, dtype, compiled) for dtype in (torch.float32, torch.bfloat16)
-                 for compiled in ((False,) if args.quick else (False, True))]
+    modes = ((torch.float32, False),) + (() if args.quick else ((torch.float32, True), (torch.bfloat16, True)))
+    settings = [("CDP L=20 cached", 1, 20, dtype, compiled) for dtype, compiled in modes]
+    settings += [("DP L=0", 1, 0, dtype, compiled) for dtype, compiled in modes]
     for name, B, L, dtype, compiled in settings:
         old = sample_call(ref, B, L, dtype, compiled, True, size)
         new = sample_call(cdp, B, L, dtype, compiled, True, size)

@@ -61,7 +61,7 @@ def ar_variant(cfg, B, device, dtype, kind):
     def call():
         if kind == "cuda graphs":
             torch.compiler.cudagraph_mark_step_begin()
-        with torch.inference_mode():
+        with torch.no_grad():  # as the actor runs it (Dynamo guards on the grad mode)
             actions, kv = sampler.sample(inputs["obs"], inputs["history"], inputs["mask"], inputs["chunk_obs"],
                                          inputs["step"], noise=inputs["noise"], past_kv=inputs["past"])
         return actions.clone(), kv.clone()

@@ -22,12 +22,13 @@ def predicted(cfg) -> float:
 
 
 def measure(cfg, B, rounds, iters, optimized=False, dtype=torch.float32):
+    """bfloat16 is the users' one path: ``optimize_for_inference(torch.bfloat16)`` on the float32 module."""
     torch.manual_seed(0)
-    sampler = DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
+    sampler = DiffusionSampler(action_dim=4, config=cfg).eval()
     if optimized:
-        optimize(sampler)
-    cached = time_ms(steady_ar_step(sampler, B, True, dtype=dtype), rounds, iters)
-    uncached = time_ms(steady_ar_step(sampler, B, False, dtype=dtype), rounds, iters)
+        optimize(sampler, None if dtype == torch.float32 else dtype)
+    cached = time_ms(steady_ar_step(sampler, B, True), rounds, iters)
+    uncached = time_ms(steady_ar_step(sampler, B, False), rounds, iters)
     return cached, uncached
 
 
@@ -62,12 +63,12 @@ def main():
         for optimized, dtype in settings:
             cached, uncached = measure(cfg, 1, rounds, iters, optimized, dtype)
             name = ("official size" + (", optimize_for_inference" if optimized else "")
-                    + (", bf16 weights" if dtype == torch.bfloat16 else ""))
+                    + ("(torch.bfloat16)" if dtype == torch.bfloat16 else ""))
             official.append((name, 1, 32, K, cached, uncached, predicted(cfg)))
     lines = ["# KV cache: latency of one AR step\n", header(),
              "- model: width 256, 8 layers, 4 heads; chunk 8; M = 8 valid + 4 redundant targets (official size: "
              "history 32, 8 targets); `optimize_for_inference` = the sampler's compiled denoising step with "
-             "the weights frozen in (Inductor freezing; with bf16 weights also autotuned against Inductor's "
+             "the weights frozen in (Inductor freezing; `optimize_for_inference(torch.bfloat16)`: the float32 module's step in bfloat16 under autocast, autotuned against Inductor's "
              "C++ GEMM template, AMX here), for both the cached and the uncached path; "
              "times in ms, median (min-max) of 3 rounds of 20 calls (fewer calls, at least 3, "
              "when a round would pass 3 s)\n",

@@ -25,22 +25,23 @@ def main():
     rounds, iters = (1, 2) if args.quick else (3, 20)
     rows = []
     for name, L in (("CDP", 20), ("DP", 0)):
-        for dtype in (torch.float32, torch.bfloat16):
-            for compiled in ((False,) if args.quick else (False, True)):
-                cfg = CDPConfig(history=L, chunk=4, n_valid=8, n_redundant=4, n_heads=4, cyclic_period=32,
-                                dropout=0.0, **size)
-                torch.manual_seed(0)
-                sampler = DiffusionSampler(action_dim=4, config=cfg).eval().to(dtype)
-                if compiled:
-                    optimize(sampler)
-                run = steady_ar_step(sampler, 1, use_cache=True, dtype=dtype)
-                try:
-                    t = time_ms(run, rounds, iters, warmup=5 if compiled else 2)
-                except Exception as err:  # a compile failure is a result too
-                    rows.append((name, str(dtype).split(".")[-1], compiled, None, f"failed: {type(err).__name__}"))
-                    continue
-                rows.append((name, str(dtype).split(".")[-1], compiled, t, ""))
-    lines = ["# Latency per action chunk (one AR step, 8 actions)\n", header("float32 / bfloat16 weights"),
+        # bfloat16 is the users' one path: optimize_for_inference(torch.bfloat16) on the float32 module.
+        for dtype, compiled in ((torch.float32, False),) + (() if args.quick else ((torch.float32, True),
+                                                                                   (torch.bfloat16, True))):
+            cfg = CDPConfig(history=L, chunk=4, n_valid=8, n_redundant=4, n_heads=4, cyclic_period=32,
+                            dropout=0.0, **size)
+            torch.manual_seed(0)
+            sampler = DiffusionSampler(action_dim=4, config=cfg).eval()
+            if compiled:
+                optimize(sampler, None if dtype == torch.float32 else dtype)
+            run = steady_ar_step(sampler, 1, use_cache=True)
+            try:
+                t = time_ms(run, rounds, iters, warmup=5 if compiled else 2)
+            except Exception as err:  # a compile failure is a result too
+                rows.append((name, str(dtype).split(".")[-1], compiled, None, f"failed: {type(err).__name__}"))
+                continue
+            rows.append((name, str(dtype).split(".")[-1], compiled, t, ""))
+    lines = ["# Latency per action chunk (one AR step, 8 actions)\n", header("float32 / bfloat16 (optimize_for_inference(torch.bfloat16))"),
              "- width 256, 8 layers, 4 heads, 8 + 4 targets, 10 DDIM steps, batch 1; CDP: history 20, chunk 4, cached\n",
              "| policy | dtype | optimize_for_inference | ms per chunk | note |", "|---|---|---|---|---|"]
     for name, dt, comp, t, note in rows:

@@ -71,12 +71,12 @@ def variant(cfg, dtype, kind, cpp):
         sample = whole_loop(sampler)
 
         def run():
-            with torch.inference_mode():
+            with torch.no_grad():  # as the actor runs it (Dynamo guards on the grad mode)
                 return sample(env["obs"], env["history"], env["mask"], env["chunk_obs"], env["step"], env["noise"],
                               env["past"])
     else:
         def run():
-            with torch.inference_mode():
+            with torch.no_grad():  # as the actor runs it (Dynamo guards on the grad mode)
                 return sampler.sample(env["obs"], env["history"], env["mask"], env["chunk_obs"], env["step"],
                                       noise=env["noise"], past_kv=env["past"])
     if kind != "eager":
