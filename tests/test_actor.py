@@ -108,6 +108,15 @@ def test_rollout_without_collector(policy, config):
     assert td["cdp", "step"].squeeze(-1).tolist() == list(range(1, 21))
     assert td["cdp", "history_mask"][-1].all()
     assert "cdp" not in td["next"].keys()
+    # By hand: step_mdp carries the root state on; td["next"] (LSTMModule's idiom) has none, and the actor says so.
+    from torchrl.envs.utils import step_mdp
+    td = env.reset()
+    for t in range(5):
+        td = actor(td)
+        assert int(td["cdp", "step"]) == t + 1
+        td = step_mdp(env.step(td))
+    with pytest.raises(KeyError, match=r"not under 'next'.*step_mdp\(env.step\(td\)\)"):
+        actor(env.step(actor(td))["next"])
 
 
 def test_multisync_collector_returns_state_free_data(policy):

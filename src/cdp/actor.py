@@ -339,9 +339,10 @@ class CDPActor(TensorDictModuleBase):
                 if not bool(reset.all()):
                     raise KeyError(
                         f"CDPActor: state ('cdp', {key!r}) is missing from the tensordict of a step that is not a "
-                        "reset. The actor writes its state at the root and step_mdp carries it on: pass the "
-                        "tensordict env.step / step_mdp returned, and append actor.make_tensordict_primer() and "
-                        "InitTracker() to the env (or pass auto_register_policy_transforms=True to the collector)."
+                        "reset. The actor writes its state at the root, not under 'next': go to the next step with "
+                        "torchrl.envs.utils.step_mdp(env.step(td)) or env.step_and_maybe_reset(td) (as env.rollout "
+                        "and collectors do), not env.step(td)['next']; and append actor.make_tensordict_primer() "
+                        "and InitTracker() to the env (or pass auto_register_policy_transforms=True to the collector)."
                     )
                 # A fresh env's state: what the primer gives at reset. A batched env whose workers hold the
                 # primer returns observations only from reset, so its first tensordict has no state.
