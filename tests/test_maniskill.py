@@ -113,8 +113,8 @@ def test_cdp_actor_in_a_collector_over_envs_that_end_at_different_times(small_co
         assert steps[:cap + 1] == list(range(1, cap + 1)) + [1], (i, steps)
         done = batch["next", "done"][i].reshape(-1)
         assert done.nonzero().reshape(-1).tolist()[0] == cap - 1
-        # The actor's step counter restarts at each env's own reset.
-        assert int(batch["cdp", "step"][i, cap]) == 0 and int(batch["cdp", "step"][i, cap - 1]) == cap - 1
+        # The actor's step counter restarts at each env's own reset (a frame holds the state after its action).
+        assert int(batch["cdp", "step"][i, cap]) == 1 and int(batch["cdp", "step"][i, cap - 1]) == cap
         assert torch.isfinite(batch["action"][i]).all()
     assert not torch.equal(batch["next", "done"][0], batch["next", "done"][1])
 
@@ -267,7 +267,7 @@ def test_a_maniskill_batch_resets_each_env_on_its_own_in_a_collector(small_confi
         assert ends[:2] == [goal - 1, 2 * goal - 1], (i, ends)  # each env ends at its own goal, again and again
         steps = batch["next", "step_count"][i].reshape(-1).tolist()
         assert steps[:goal + 1] == list(range(1, goal + 1)) + [1]
-        assert int(batch["cdp", "step"][i, goal]) == 0  # the actor's state restarted with the env
+        assert int(batch["cdp", "step"][i, goal]) == 1  # the actor's state restarted with the env (post-action)
     # Resets went to the finished envs only, never to the whole batch after the first ones (the spec
     # probe and the collector's start).
     assert fake.resets[:2] == [[0, 1, 2, 3]] * 2, fake.resets[:6]
