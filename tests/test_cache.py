@@ -99,14 +99,14 @@ def test_optimize_for_inference_matches_eager():
     for use_cache, ref in eager.items():
         got, _ = run_ar_steps(sampler, cfg, 3, use_cache=use_cache)
         for k, (a, b) in enumerate(zip(got, ref)):
-            torch.testing.assert_close(a, b, atol=1e-4, rtol=0, msg=f"use_cache={use_cache}, AR step {k}")
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=f"use_cache={use_cache}, AR step {k}")
     # A second sampler of the same class must not reuse the first one's graph (its weights are baked in).
     torch.manual_seed(1)
     other = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
     other_eager, _ = run_ar_steps(other, cfg, 2, use_cache=True)
     other.optimize_for_inference()
     for k, (a, b) in enumerate(zip(run_ar_steps(other, cfg, 2, use_cache=True)[0], other_eager)):
-        torch.testing.assert_close(a, b, atol=1e-4, rtol=0, msg=f"second sampler, AR step {k}")
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=f"second sampler, AR step {k}")
     # Frozen weights go stale in training: train() drops the compiled step, and sampling is eager again.
     sampler.train().eval()
     with torch.no_grad():
@@ -161,9 +161,10 @@ def test_optimize_for_inference_bfloat16_tracks_float32(how):
     got, _ = run_ar_steps(low, cfg, 2, use_cache=True, dtype=dtype)
     for k, (a, b) in enumerate(zip(got, ref)):
         assert a.dtype == dtype and torch.isfinite(a).all()
-        # Eager bfloat16 is 0.03 off float32 here; a wrong graph would be ~1 off; exact float32 would be < 1e-5.
+        # Within issue 37's 3e-2 of float32's actions (0.018-0.026 here; eager bfloat16 is 0.025-0.033 off, a
+        # wrong graph would be ~1 off), and not float32 itself (exact float32 would be < 1e-5).
         err = (a.float() - b).abs().max().item()
-        assert 1e-4 < err < 0.1, f"AR step {k}: {err}"
+        assert 1e-4 < err < 3e-2, f"AR step {k}: {err}"
 
 
 def test_each_optimised_sampler_compiles_its_own_graphs():
@@ -205,10 +206,10 @@ def test_optimize_for_inference_compiles_at_the_call_and_says_when_a_shape_runs_
     graphs = counters["stats"]["unique_graphs"]
     got, _ = steady_ar_step(sampler, 2)()  # the actor's call at that shape: no new graph
     assert counters["stats"]["unique_graphs"] == graphs
-    torch.testing.assert_close(got, eager[2], atol=1e-4, rtol=0)
+    torch.testing.assert_close(got, eager[2], atol=1e-5, rtol=0)
     with torch._dynamo.config.patch(recompile_limit=3), pytest.warns(UserWarning, match="past Dynamo's recompile"):
         got, _ = steady_ar_step(sampler, 3)()
-    torch.testing.assert_close(got, eager[3], atol=1e-4, rtol=0)
+    torch.testing.assert_close(got, eager[3], atol=1e-5, rtol=0)
 
 
 def test_threads_are_chosen_by_measurement_fewest_within_ten_percent():
