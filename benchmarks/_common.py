@@ -76,6 +76,11 @@ def save_bars(name: str, labels, values, xlabel: str, horizontal: bool = False) 
     (ax.barh if horizontal else ax.bar)(labels, values)
     (ax.set_xlabel if horizontal else ax.set_ylabel)(xlabel)
     ax.tick_params(axis="y" if horizontal else "x", labelsize=7)
+    return save_fig(fig, name)
+
+
+def save_fig(fig, name: str) -> str:
+    """``fig`` to ``results/<name>.png``; returns the markdown line that shows it."""
     fig.tight_layout()
     RESULTS.mkdir(parents=True, exist_ok=True)
     fig.savefig(RESULTS / f"{name}.png", dpi=120)

@@ -216,7 +216,7 @@ def plot(name, rows, bound) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from _common import RESULTS
+    from _common import save_fig
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     ax.barh([r[0] for r in rows], [r[1][0] for r in rows], xerr=[[r[1][0] - r[1][1] for r in rows],
@@ -227,10 +227,7 @@ def plot(name, rows, bound) -> str:
     ax.set_xlabel("ms per optimiser step (batch 64)")
     ax.tick_params(axis="y", labelsize=7)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    fig.savefig(RESULTS / f"{name}.png", dpi=120)
-    return f"\n![{name}]({name}.png)\n"
+    return save_fig(fig, name)
 
 
 if __name__ == "__main__":

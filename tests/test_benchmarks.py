@@ -19,6 +19,15 @@ def test_benchmark_script_runs(script):
     assert (BENCH / "results" / f"{script}_quick.png").stat().st_size > 1000
 
 
+def test_official_comparison_names_the_folder_it_cannot_use(tmp_path):
+    """official.py imports the official code from a folder given by the user (none ships here): a wrong one
+    is refused with its path and what should be there, before any timing."""
+    proc = subprocess.run([sys.executable, "official.py", "--official", str(tmp_path)], cwd=BENCH,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert f"--official {tmp_path}: no diffusion_policy/policy/cdp3.py there" in proc.stderr, proc.stderr[-2000:]
+
+
 def test_robofactory_study_runs_resumes_and_reports(tmp_path):
     """Table 1's four methods on Lift Barrier at a tiny budget; a rerun finds every run recorded."""
     import json

@@ -48,17 +48,24 @@ def run_ar_steps(sampler, cfg, n_ar, use_cache, seed=0, B=3, A=3, T_mem=2, dtype
 
 @pytest.mark.parametrize("history,chunk,n_valid", [(8, 2, 4), (8, 4, 4), (12, 4, 8), (4, 4, 8), (0, 4, 4)])
 def test_cached_equals_uncached(history, chunk, n_valid):
+    """In float64 the cached step is the uncached one to 1e-12 (the cache's logic is exact); in float32 the
+    two differ only by rounding: the GEMMs run on different row counts, for which MKL's sgemm picks kernels
+    that sum in different orders, and trained-scale weights amplify that over the AR steps (1e-6 to 4e-5
+    over seeds here, with either weight layout)."""
     cfg = CDPConfig(history=history, chunk=chunk, n_valid=n_valid, n_redundant=2, d_model=32, n_layers=3,
                     n_heads=4, cyclic_period=32, num_inference_steps=6)
     torch.manual_seed(0)
     sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
     n_ar = 5
-    cached, mask = run_ar_steps(sampler, cfg, n_ar, use_cache=True)
-    uncached, _ = run_ar_steps(sampler, cfg, n_ar, use_cache=False)
-    if history:
-        assert mask.all(), "the history must have filled up within the run"
-    for k, (a, b) in enumerate(zip(cached, uncached)):
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=f"AR step {k}")
+    for dtype, atol in ((torch.float64, 1e-12), (torch.float32, 1e-4)):
+        sampler.to(dtype)
+        cached, mask = run_ar_steps(sampler, cfg, n_ar, use_cache=True, dtype=dtype)
+        uncached, _ = run_ar_steps(sampler, cfg, n_ar, use_cache=False, dtype=dtype)
+        if history:
+            assert mask.all(), "the history must have filled up within the run"
+        for k, (a, b) in enumerate(zip(cached, uncached)):
+            assert a.dtype == dtype
+            torch.testing.assert_close(a, b, atol=atol, rtol=0, msg=f"{dtype}, AR step {k}")
 
 
 def test_history_changes_the_actions():
@@ -242,3 +249,35 @@ def test_threads_are_chosen_by_measurement_fewest_within_ten_percent():
             sampler.optimize_for_inference(threads="fast")
     finally:
         torch.set_num_threads(before)
+
+
+def test_transformer_weights_are_stored_in_out_and_keep_it_through_copies_loads_and_training():
+    """The AR step's GEMMs read W.t() contiguous (MKL's fast path at a few rows); copies, checkpoints,
+    dtype casts and optimiser steps must keep that layout, and the values are nn.Linear's."""
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, n_heads=4,
+                    cyclic_period=16, num_inference_steps=3)
+
+    def linears(sampler):
+        return [m for m in sampler.transformer.modules() if isinstance(m, torch.nn.Linear)]
+
+    def stored_in_out(sampler):
+        return all(m.weight.t().is_contiguous() and not m.weight.is_contiguous() for m in linears(sampler))
+
+    torch.manual_seed(0)
+    sampler = DiffusionSampler(action_dim=3, config=cfg)
+    assert len(linears(sampler)) > 10 and stored_in_out(sampler)
+    fresh = DiffusionSampler(action_dim=3, config=cfg)
+    fresh.load_state_dict(sampler.state_dict())
+    assert stored_in_out(fresh) and all(torch.equal(a, b) for a, b in zip(fresh.parameters(), sampler.parameters()))
+    assert stored_in_out(copy.deepcopy(sampler)) and stored_in_out(copy.deepcopy(sampler).to(torch.float64))
+    opt = torch.optim.AdamW(sampler.parameters(), lr=1e-3)
+    B, L, D = 4, cfg.history, cfg.d_model
+    for _ in range(2):
+        opt.zero_grad()
+        sampler.loss(torch.randn(B, cfg.horizon, 3), torch.randn(B, 2, D), torch.randn(B, L, 3),
+                     torch.ones(B, L, dtype=torch.bool), torch.randn(B, cfg.n_chunks, 2, D),
+                     torch.randint(0, 100, (B,))).backward()
+        assert all(m.weight.grad.stride() == m.weight.stride() for m in linears(sampler))
+        opt.step()
+    assert stored_in_out(sampler)
+    assert not torch.equal(sampler.transformer.action_out.weight, fresh.transformer.action_out.weight)

@@ -26,6 +26,7 @@ import os
 import shutil
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -165,8 +166,14 @@ def _write(folder: Path, parent: Path, encode, ar_step, meta: dict, obs: list, a
     """The folder's files, written beside it and renamed into place (an earlier export moved aside first)."""
     work = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=parent))
     try:
-        torch.export.save(encode, str(work / "encode.pt2"))
-        torch.export.save(ar_step, str(work / "ar_step.pt2"))
+        with warnings.catch_warnings():
+            # The transformer's Linear weights are (in, out)-ordered views of their own storage (see
+            # CausalActionTransformer._init_weights); the archive writer stores such a storage whole, with
+            # the view's strides (the test loads it and gets the same actions), and warns that no
+            # contiguous tensor covers it.
+            warnings.filterwarnings("ignore", message="No complete tensor found in the group")
+            torch.export.save(encode, str(work / "encode.pt2"))
+            torch.export.save(ar_step, str(work / "ar_step.pt2"))
         shutil.copyfile(runtime.__file__, work / "cdp_runtime.py")
         (work / "export.json").write_text(json.dumps(meta, indent=1))
         if aot:

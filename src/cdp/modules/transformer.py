@@ -657,6 +657,12 @@ class CausalActionTransformer(nn.Module):
         if isinstance(module, nn.Linear):
             nn.init.normal_(module.weight, std=0.02)
             nn.init.zeros_(module.bias)
+            # Stored as (in, out) in memory (the (out, in) tensor a transposed view), so F.linear's GEMM
+            # is x @ W.t() with W.t() contiguous: at the 8-16 rows of an AR step MKL's sgemm is 1.6-1.8x
+            # faster that way than on nn.Linear's layout, which it repacks on every call (weights that
+            # do not fit the cache, 1 thread, AMD EPYC); the eager official-size AR step took 10-19 % less.
+            # Values, shapes, state dicts, .to() and deepcopy are unchanged; gradients take the layout.
+            module.weight.data = module.weight.data.t().contiguous().t()
 
     @property
     def cache_exact(self) -> bool:
