@@ -154,7 +154,9 @@ def mkl_floor_ms(fn, cold_mb: int = 64) -> float:
         fn()
     total = 0.0
     for (m, k, n), count in mode.shapes.items():
-        raw = [torch.randn(n, k) for _ in range(max(2, cold_mb * 2 ** 20 // (4 * n * k)))]
+        # At most 256 copies: MKL's packed buffers have a floor in size, and a tiny weight (the action
+        # embedding's 4 -> 256) at 64 MB of copies took 24 GB packed (the run was OOM-killed).
+        raw = [torch.randn(n, k) for _ in range(max(2, min(256, cold_mb * 2 ** 20 // (4 * n * k))))]
         packed = [torch.ops.mkl._mkl_reorder_linear_weight(w, m) for w in raw]
         x, bias = torch.randn(m, k), torch.randn(n)
 
