@@ -73,7 +73,7 @@ def main():
     p.add_argument("--quick", action="store_true")
     args = p.parse_args()
     frames = 80 if args.quick else 800
-    size = dict(d_model=32, n_layers=2) if args.quick else dict(d_model=256, n_layers=8)
+    size = dict(d_model=32, n_layers=1) if args.quick else dict(d_model=256, n_layers=8)
     env_fn = functools.partial(make_pendulum, 200)
     env = make_pendulum()
     mlp = TensorDictModule(torch.nn.Sequential(torch.nn.Flatten(-2), torch.nn.Linear(6, 64), torch.nn.Tanh(),

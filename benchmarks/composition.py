@@ -116,7 +116,7 @@ def main():
     import cdp
 
     ref = import_ref(args.ref)
-    size = dict(d_model=32, n_layers=2) if args.quick else dict(d_model=256, n_layers=8)
+    size = dict(d_model=32, n_layers=1) if args.quick else dict(d_model=256, n_layers=8)
     rounds, iters = (2, 2) if args.quick else (args.rounds, 10)
     rows = []
     modes = ((torch.float32, False),) + (() if args.quick else ((torch.float32, True), (torch.bfloat16, True)))

@@ -143,7 +143,7 @@ def main():
     if args.checkpoint:
         policy = CausalDiffusionPolicy.load(args.checkpoint).eval()
     else:
-        size = dict(d_model=32, n_layers=2) if args.quick else dict(d_model=256, n_layers=8)
+        size = dict(d_model=32, n_layers=1) if args.quick else dict(d_model=256, n_layers=8)
         cfg = CDPConfig(history=32, chunk=8, n_valid=8, n_redundant=0, n_heads=4, cyclic_period=40,
                         num_inference_steps=10, dropout=0.0, **size)
         torch.manual_seed(0)

@@ -1,6 +1,7 @@
 """The cached AR step's small GEMMs on each CPU backend: MKL, MKL prepacked, oneDNN prepacked, Inductor's C++ template.
 
     python benchmarks/gemm_backends.py [--quick] [--rounds 5]
+    python benchmarks/gemm_backends.py --in-graph [--quick]      # in a compiled graph, weights hot and cold
 
 At batch 1 the AR step's linear layers multiply 8-16 rows (the targets, plus the new history in the
 first denoising step) by the official size's weights (width 256, MLP 1024). Each backend is what one
@@ -12,6 +13,16 @@ bfloat16, on 1 and 2 threads, and on 2 threads with another process busy on one 
 the 1024-cube matmul rate measured in the same process: the rate the GEMM-bound estimate of the
 step uses. A backend the CPU cannot run (oneDNN bfloat16 without AVX-512 or AVX-NE-CONVERT) is
 listed as such. Writes results/gemm_backends.md and .png (``_quick`` with ``--quick``).
+
+Timed one call at a time, a compiled GEMM carries the compiled function's own call cost (tens of us)
+and keeps its weight hot in cache: neither is what the step sees. ``--in-graph`` times the GEMMs
+where they run, inside one compiled graph (the frozen step ``optimize_for_inference`` builds): a chain
+of MLP-shaped blocks (``x + W2 relu(W1 x)``, ``x + W3 x``: 256 -> 1024 -> 256 and 256 -> 256) at 8
+and 16 rows, its weights either hot (4.5 MB, inside the last-level cache) or cold (54 MB, more than
+it: every weight comes from memory once per pass, as the official-size step's 36 MB do once per
+denoising step), eager (``F.linear``, our (in, out) weight layout), compiled with MKL's packed GEMM
+(freezing alone) and compiled with Inductor's C++ template (freezing, the template preferred as
+``optimize_for_inference`` does). Writes results/gemm_in_graph.md and .png.
 """
 from __future__ import annotations
 
@@ -80,11 +91,125 @@ def cube_gflops(dtype, rounds) -> float:
     return 2 * 1024 ** 3 / us / 1e3
 
 
+class Chain(torch.nn.Module):
+    """``blocks`` MLP-shaped blocks: the step's 256 -> 1024 -> 256 and 256 -> 256 GEMMs, one after another."""
+
+    def __init__(self, blocks: int, width: int = 256, hidden: int = 1024):
+        super().__init__()
+        self.up = torch.nn.ModuleList(torch.nn.Linear(width, hidden) for _ in range(blocks))
+        self.down = torch.nn.ModuleList(torch.nn.Linear(hidden, width) for _ in range(blocks))
+        self.square = torch.nn.ModuleList(torch.nn.Linear(width, width) for _ in range(blocks))
+        for m in self.modules():  # the transformer's layout: (in, out) in memory
+            if isinstance(m, torch.nn.Linear):
+                m.weight.data = m.weight.data.t().contiguous().t()
+
+    def forward(self, x):
+        for up, down, square in zip(self.up, self.down, self.square):
+            x = x + down(torch.relu(up(x)))
+            x = x + square(x)
+        return x
+
+
+def compiled(chain, x, template: bool):
+    """``chain`` compiled as ``optimize_for_inference`` compiles the step: frozen weights, the C++ wrapper, and
+    either MKL's packed GEMM (freezing alone) or Inductor's C++ template (preferred, as in float32 now)."""
+    import copy
+
+    from cdp.modules.diffusion import _PREFER_CPP_GEMM, _hook_autotuning
+
+    options = {"freezing": True, "cpp_wrapper": True}
+    if template:
+        options.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN", autotune_num_choices_displayed=0)
+        _hook_autotuning()
+    fn = torch.compile(copy.deepcopy(chain), dynamic=False)
+    token = _PREFER_CPP_GEMM.set(template)
+    try:
+        with torch._inductor.config.patch(**options):
+            t0 = time.perf_counter()
+            fn(x)
+            seconds = time.perf_counter() - t0
+    finally:
+        _PREFER_CPP_GEMM.reset(token)
+    return fn, seconds
+
+
+def in_graph(args):
+    """The ``--in-graph`` table: per-GEMM time inside one compiled graph, weights hot and cold."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from _common import save_fig
+
+    sizes = {"hot": 2} if args.quick else {"hot": 2, "cold": 24}  # blocks: 4.5 MB / 54 MB of float32 weights
+    row_counts = (8,) if args.quick else (8, 16)
+    thread_counts = (1,) if args.quick else (1, 2)
+    rounds = 2 if args.quick else args.rounds
+    torch.manual_seed(0)
+    results = []
+    with torch.no_grad():
+        for size, blocks in sizes.items():
+            chain = Chain(blocks).eval()
+            mb = sum(m.weight.numel() * 4 for m in chain.modules() if isinstance(m, torch.nn.Linear)) / 1e6
+            n_gemm = 3 * blocks
+            for threads in thread_counts:
+                torch.set_num_threads(threads)
+                for rows_n in row_counts:
+                    x = torch.randn(rows_n, 256)
+                    ref = chain(x)
+                    torch._dynamo.reset()  # Dynamo's recompile limit counts the chain's every compile: start afresh
+                    calls = {"eager F.linear": (chain, 0.0)}
+                    calls["compiled, MKL packed"] = compiled(chain, x, template=False)
+                    calls["compiled, C++ template"] = compiled(chain, x, template=True)
+                    flops = 2 * rows_n * mb * 1e6 / 4
+                    timed = {name: [] for name in calls}
+                    for _ in range(rounds):  # interleaved, so the VM's drift hits all alike
+                        for name, (fn, _) in calls.items():
+                            timed[name].append(per_call_us(lambda: fn(x), 1, calls=20))
+                    for name, (fn, compile_s) in calls.items():
+                        us = statistics.median(timed[name])
+                        err = ((fn(x) - ref).abs().max() / ref.abs().max()).item()  # the residual chain grows
+                        results.append(dict(size=size, mb=mb, threads=threads, rows=rows_n, backend=name,
+                                            us_gemm=us / n_gemm, gbs=mb * 1e3 / us, gflops=flops / us / 1e3,
+                                            compile_s=compile_s, err=err))
+                        print(results[-1], flush=True)
+    torch.set_num_threads(1 if args.quick else 2)
+    lines = ["# The step's GEMMs inside one compiled graph, weights hot and cold\n", header("float32"),
+             f"- a chain of MLP-shaped blocks (256 -> 1024 -> 256 and 256 -> 256, residual), {', '.join(f'{k}: {v} blocks' for k, v in sizes.items())}; "
+             f"median of {rounds} interleaved rounds of 20 passes; us per GEMM = a pass / its GEMMs; GB/s = weights read "
+             "a pass / its time; compile = the first call's seconds; rel. err = max |out - eager| / max |eager|; CPU ISA: "
+             + cpu_isa() + "\n",
+             "| weights | MB | threads | rows | backend | us per GEMM | weights GB/s | GFLOP/s | compile s | rel. err |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(f"| {r['size']} | {r['mb']:.1f} | {r['threads']} | {r['rows']} | {r['backend']} | {r['us_gemm']:.0f} "
+                     f"| {r['gbs']:.1f} | {r['gflops']:.1f} | {r['compile_s']:.0f} | {r['err']:.0e} |")
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    groups = list(dict.fromkeys((r["size"], r["threads"], r["rows"]) for r in results))
+    names = list(dict.fromkeys(r["backend"] for r in results))
+    width = 0.8 / len(names)
+    for i, name in enumerate(names):
+        ys = [next(r["gbs"] for r in results if (r["size"], r["threads"], r["rows"]) == g_ and r["backend"] == name)
+              for g_ in groups]
+        ax.bar([j + i * width for j in range(len(groups))], ys, width, label=name)
+    ax.set_xticks([j + 0.4 for j in range(len(groups))], [f"{s}, {t} thr, {m} rows" for s, t, m in groups],
+                  rotation=30, fontsize=7, ha="right")
+    ax.set_ylabel("weights read, GB/s")
+    ax.legend(fontsize=7)
+    name = "gemm_in_graph_quick" if args.quick else "gemm_in_graph"
+    lines.append(save_fig(fig, name))
+    write(name, "\n".join(lines) + "\n")
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true")
     p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--in-graph", action="store_true", help="time the GEMMs inside one compiled graph instead")
     args = p.parse_args()
+    if args.in_graph:
+        return in_graph(args)
     shapes = SHAPES[:1] if args.quick else SHAPES
     rounds = 1 if args.quick else args.rounds
     dtypes = (torch.float32,) if args.quick else (torch.float32, torch.bfloat16)

@@ -73,7 +73,7 @@ def ar_variant(cfg, B, device, dtype, kind):
 
 
 def train_variant(device, quick, bf16, compiled):
-    size = dict(d_model=32, n_layers=2) if quick else dict(d_model=256, n_layers=8)
+    size = dict(d_model=32, n_layers=1) if quick else dict(d_model=256, n_layers=8)
     cfg = CDPConfig(history=32, chunk=8, n_valid=8, n_redundant=0, n_heads=4, cyclic_period=40, dropout=0.0, **size)
     from torchrl.data import Composite, Unbounded
 
@@ -106,7 +106,7 @@ def main():
     if not args.quick and not torch.cuda.is_available():
         raise SystemExit("gpu.py: torch sees no CUDA GPU (run with --quick to try the script on the CPU)")
     device = torch.device("cpu" if args.quick else "cuda")
-    size = dict(d_model=32, n_layers=2) if args.quick else dict(d_model=256, n_layers=8)
+    size = dict(d_model=32, n_layers=1) if args.quick else dict(d_model=256, n_layers=8)
     rounds, iters = (1, 2) if args.quick else (args.rounds, args.iters)
     cfg = CDPConfig(history=32, chunk=8, n_valid=8, n_redundant=0, n_heads=4, cyclic_period=40,
                     num_inference_steps=10, dropout=0.0, **size)

@@ -40,7 +40,7 @@ def main():
     args = p.parse_args()
     histories = [8, 16] if args.quick else [8, 16, 32, 64, 128, 256]
     batches = [1] if args.quick else [1, 16]
-    size = dict(d_model=32, n_layers=2) if args.quick else dict(d_model=256, n_layers=8)
+    size = dict(d_model=32, n_layers=1) if args.quick else dict(d_model=256, n_layers=8)
     rounds, iters = (1, 2) if args.quick else (args.rounds, args.iters)
     rows, curves = [], {}
     for B in batches:

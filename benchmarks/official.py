@@ -16,7 +16,8 @@ chunk 8, 8 targets, 10 DDIM steps), without the observation encoder:
   ``horizon = L + 8``), under ``no_grad``, in ``eval()``;
 - ours: :func:`cdp.modules.steady_ar_step` (what every benchmark here times), eager and after
   ``optimize_for_inference()`` (float32; compiled at the official size only: a compile per shape costs
-  a minute here);
+  one to two minutes here), and optimised with MKL's packed GEMM in place of Inductor's C++ template
+  (what ``optimize_for_inference`` compiled before), in the same rounds;
 - ``--ref``: the same step of a commit of this repository (composition.py's ``import_ref``).
 
 The callables are timed in interleaved rounds (the order rotating each round), so the VM's drift hits
@@ -118,13 +119,17 @@ def official_step(DP, Scheduler, L: int):
     return run
 
 
-def our_step(pkg, L: int, optimized: bool):
+def our_step(pkg, L: int, optimized: bool, mkl: bool = False):
+    """Our steady AR step; ``mkl``: optimised with the kernels optimize_for_inference used in float32 before it
+    took Inductor's C++ template (MKL's packed GEMM, freezing alone), for a comparison in the same rounds."""
     cfg = pkg.CDPConfig(history=L, chunk=CHUNK, n_valid=TARGETS, n_redundant=0, cyclic_period=L + TARGETS,
                         num_inference_steps=STEPS, dropout=0.0, **SIZE)
     torch.manual_seed(0)
     sampler = pkg.modules.DiffusionSampler(action_dim=4, config=cfg).eval()
     if optimized:
         optimize(sampler)
+        if mkl:
+            sampler._inductor = {"freezing": True, "cpp_wrapper": True}  # read when the first call compiles
     run = pkg.modules.steady_ar_step(sampler, 1, True)
     run.weight_bytes = sum(p.numel() * p.element_size() for p in sampler.parameters())
     return run
@@ -145,7 +150,7 @@ class _GemmShapes(TorchDispatchMode):
 
 
 def mkl_floor_ms(fn, cold_mb: int = 64) -> float:
-    """What MKL's prepacked float32 GEMMs (the kernels the optimised step calls) take for the GEMMs ``fn`` runs.
+    """What MKL's prepacked float32 GEMMs (what the optimised step called before the C++ template) take for the GEMMs ``fn`` runs.
 
     Each shape is timed on distinct weights cycled through ``cold_mb`` MB, more than a last-level cache holds,
     as a step that reads all its weights once per denoising step finds them; times the shape's count, summed.
@@ -266,10 +271,12 @@ def main():
             cube, gbps = cube_gflops(), read_gbps()
             groups = [interleaved(fns, args.rounds)]
             if L in args.optimized_at:
-                optimised = our_step(cdp, L, True)
+                optimised = {"ours optimised": our_step(cdp, L, True),
+                             "ours optimised, MKL": our_step(cdp, L, True, mkl=True)}
                 for d in (work, weights, floor):
-                    d["ours optimised"] = d["ours eager"]
-                groups.append(interleaved({"official": official, "ours optimised": optimised}, args.rounds))
+                    for name in optimised:
+                        d[name] = d["ours eager"]
+                groups.append(interleaved({"official": official, **optimised}, args.rounds))
             # before and after: the faster of the two is the machine's rate
             cube, gbps = max(cube, cube_gflops()), max(gbps, read_gbps())
             rows = [(name, t, group["official"]) for group in groups for name, t in group.items()
@@ -292,8 +299,9 @@ def main():
              "1024-cube float32 matmul rate measured in the same process and thread count; weight bound = the "
              "float32 weights read once per denoising step (10x a step) at the read bandwidth of a 256 MB sum "
              "measured there too; MKL floor = the step's own GEMM shapes (rows x in -> out, counted as it runs) "
-             "timed on MKL's prepacked float32 kernels (what the optimised step calls) with the weights cold "
-             "(distinct weights cycled through 64 MB), summed; goals (issue 37): optimised <= 0.3x official, "
+             "timed on MKL's prepacked float32 kernels with the weights cold "
+             "(distinct weights cycled through 64 MB), summed; 'ours optimised' runs Inductor's C++ GEMM template, "
+             "'ours optimised, MKL' the kernels it ran before (MKL's packed GEMM), in the same rounds; goals (issue 37): optimised <= 0.3x official, "
              "eager <= 0.8x at every L, optimised within 3x of the GEMM bound\n",
              "| threads | L | step | ms | / official | GFLOP | GEMM bound ms | / GEMM bound | weights MB | "
              "weight bound ms | / weight bound | MKL floor ms | / MKL floor |",

@@ -93,7 +93,7 @@ def main():
     p.add_argument("--rounds", type=int, default=8)
     p.add_argument("--iters", type=int, default=20)
     args = p.parse_args()
-    size = dict(d_model=32, n_layers=2) if args.quick else dict(d_model=256, n_layers=8)
+    size = dict(d_model=32, n_layers=1) if args.quick else dict(d_model=256, n_layers=8)
     rounds, iters = (2, 2) if args.quick else (args.rounds, args.iters)
     cfg = CDPConfig(history=32, chunk=8, n_valid=8, n_redundant=0, n_heads=4, cyclic_period=40,
                     num_inference_steps=10, dropout=0.0, **size)

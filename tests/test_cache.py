@@ -94,26 +94,31 @@ def test_history_changes_the_actions():
 
 
 def test_optimize_for_inference_matches_eager():
-    """The compiled, weight-frozen sampler gives the eager sampler's actions, cached and uncached."""
-    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, n_heads=4,
+    """The compiled, weight-frozen sampler gives the eager sampler's actions, cached and uncached; in float32 on
+    a CPU its linear layers (64 wide and more) run on Inductor's C++ GEMM template (not MKL)."""
+    from torch._dynamo.utils import counters
+
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=64, n_layers=2, n_heads=4,
                     cyclic_period=16, num_inference_steps=3)
     torch.manual_seed(0)
     sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
     keys = set(sampler.state_dict())
     eager = {c: run_ar_steps(sampler, cfg, 3, use_cache=c)[0] for c in (True, False)}
     sampler.optimize_for_inference()
+    counters.clear()
+    with torch._inductor.config.patch(fx_graph_cache=False):  # generate the kernels here, not from disk
+        run_ar_steps(sampler, cfg, 2, use_cache=True)
+    # The template's kernels: at least one per linear layer 64 wide or more, over the cached step's two graphs
+    # (MKL's path: 0; the action embedding and head, 3 -> 64 and 64 -> 3, keep MKL).
+    n_linear = sum(isinstance(m, torch.nn.Linear) and min(m.in_features, m.out_features) >= 64
+                   for m in sampler.transformer.modules())
+    assert counters["inductor"]["cpp_templated_kernel_counter"] >= n_linear, dict(counters["inductor"])
     assert set(sampler.state_dict()) == keys, "the compiled step must not enter the state dict"
     for use_cache, ref in eager.items():
         got, _ = run_ar_steps(sampler, cfg, 3, use_cache=use_cache)
         for k, (a, b) in enumerate(zip(got, ref)):
             torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=f"use_cache={use_cache}, AR step {k}")
-    # A second sampler of the same class must not reuse the first one's graph (its weights are baked in).
-    torch.manual_seed(1)
-    other = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
-    other_eager, _ = run_ar_steps(other, cfg, 2, use_cache=True)
-    other.optimize_for_inference()
-    for k, (a, b) in enumerate(zip(run_ar_steps(other, cfg, 2, use_cache=True)[0], other_eager)):
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=f"second sampler, AR step {k}")
+    # A second sampler of the class compiles graphs of its own (its weights are baked in): the next test.
     # Frozen weights go stale in training: train() drops the compiled step, and sampling is eager again.
     sampler.train().eval()
     with torch.no_grad():
@@ -189,10 +194,14 @@ def test_each_optimised_sampler_compiles_its_own_graphs():
     with torch._dynamo.config.patch(recompile_limit=2):
         for seed in range(2):
             torch.manual_seed(seed)
-            sampler = DiffusionSampler(action_dim=3, config=cfg).eval().optimize_for_inference()
+            sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
+            eager, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)
+            sampler.optimize_for_inference()
             before = counters["stats"]["unique_graphs"]
-            run_ar_steps(sampler, cfg, 2, use_cache=True)  # two graphs: the first denoising step, the later ones
+            got, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)  # two graphs: the first denoising step, the rest
             assert counters["stats"]["unique_graphs"] - before == 2, f"sampler {seed} ran eager"
+            for k, (a, b) in enumerate(zip(got, eager)):  # its own weights, not the first sampler's baked-in ones
+                torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=f"sampler {seed}, AR step {k}")
 
 
 def test_optimize_for_inference_compiles_at_the_call_and_says_when_a_shape_runs_eager(caplog):
@@ -203,7 +212,7 @@ def test_optimize_for_inference_compiles_at_the_call_and_says_when_a_shape_runs_
 
     from cdp.modules import steady_ar_step
 
-    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, n_heads=4,
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, n_heads=4,
                     cyclic_period=16, num_inference_steps=3)
     torch.manual_seed(0)
     sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()

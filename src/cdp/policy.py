@@ -161,8 +161,10 @@ class CausalDiffusionPolicy(TensorDictSequential):
         is logged with its time, and a shape past Dynamo's recompile limit
         warns that it runs eager. On a CPU torch's (process-wide) thread count
         is set to the fewest threads within 10 % of the fastest AR step,
-        measured at this call (``threads=None`` keeps it, an int sets it),
-        and bfloat16 GEMM kernels are autotuned.
+        measured at this call (``threads=None`` keeps it, an int sets it);
+        float32 linear layers 64 wide or more run on Inductor's C++ GEMM
+        template, bfloat16 ones on whichever of it and oneDNN autotuning
+        finds faster.
         """
         self.eval()
         self.sampler.optimize_for_inference(dtype, batch_sizes=batch_sizes, n_tokens=self.n_tokens, threads=threads)

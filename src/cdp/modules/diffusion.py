@@ -12,6 +12,7 @@ saves a heavy runtime dependency.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import logging
 import math
 import time
@@ -133,6 +134,48 @@ def _native_bf16() -> bool:
     return bool(check()) if check is not None else True  # unknown: do not warn
 
 
+# Set while an optimised float32 step compiles on a CPU: its GEMMs then take Inductor's C++ template.
+_PREFER_CPP_GEMM = contextvars.ContextVar("cdp_prefer_cpp_gemm", default=False)
+_HOOKED = False
+# Below this width (a GEMM's in or out features) a linear layer keeps MKL: at width 32 the template took
+# 10 % off an AR step of 4 ms for 40 % more compile time, at 256 a third off a step of 100 ms.
+CPP_GEMM_MIN_WIDTH = 64
+
+
+def _prefer_cpp_gemm(choices):
+    """Inductor's autotuning hook: while :data:`_PREFER_CPP_GEMM` is set, a GEMM that has C++ template
+    choices keeps only those (only the ATen ones when it is narrower than :data:`CPP_GEMM_MIN_WIDTH`); one
+    without (a product of activations) keeps what it has. Nothing is timed at the call.
+
+    Why not let the autotuner time them: it times one GEMM over and over, its weights hot in cache, where
+    MKL wins at a few rows; in the step every weight is read once per denoising step from memory (36 MB at
+    the official size, more than the last-level cache), and there the template's prepacked, blocked weights
+    stream 1.1-2.4x faster (``benchmarks/gemm_backends.py --in-graph``).
+    """
+    if not _PREFER_CPP_GEMM.get():
+        return choices
+    from torch._inductor.select_algorithm import ExternKernelCaller
+
+    templates = [c for c in choices if not isinstance(c, ExternKernelCaller)]
+    externs = [c for c in choices if isinstance(c, ExternKernelCaller)]
+    if not (templates and externs):
+        return choices
+    try:
+        width = min(int(choices[0].input_nodes[0].get_size()[-1]), int(choices[0].layout.size[-1]))  # K, N
+    except (AttributeError, IndexError, TypeError):  # a shape Inductor describes otherwise: the template
+        width = CPP_GEMM_MIN_WIDTH
+    return templates if width >= CPP_GEMM_MIN_WIDTH else externs
+
+
+def _hook_autotuning():
+    global _HOOKED
+    if not _HOOKED:
+        from torch._inductor.select_algorithm import add_preprocessing_fn
+
+        add_preprocessing_fn(_prefer_cpp_gemm)
+        _HOOKED = True
+
+
 def _identity_guards(entries):
     """Dynamo guards a frozen denoising step keeps: everything but the module's bookkeeping.
 
@@ -206,11 +249,16 @@ class DiffusionSampler(TensorDictModuleBase):
         bfloat16 linear has a fixed cost of ~30 us a call, the template's AMX
         micro-kernel 4-15 us, so on an AMX CPU bfloat16 steps ran 1.5x faster
         than float32's; on an AVX2-only CPU bfloat16 ran slower whatever the
-        kernel (``benchmarks/results/gemm_backends.md``). Float32 keeps MKL
-        with packed weights without timing it at the call: it was the
-        fastest float32 kernel at every GEMM shape of the step on 1 thread on
-        both CPUs measured (AMX and AVX2), and autotuning float32 too
-        doubled the compile time for no choice that changed.
+        kernel (``benchmarks/results/gemm_backends.md``). In float32 on a CPU
+        every linear layer with a frozen weight, at least 64 wide, takes
+        Inductor's C++ GEMM template, untimed: timed alone (weights hot in
+        cache) MKL's packed kernel looks faster at a few rows, but inside the
+        compiled step, where each weight comes from memory once per denoising
+        step, the template's blocked, prepacked weights stream faster: the
+        official-size AR step (36 MB of weights) ran 1.5x faster on 1 thread
+        and 1.6x on 2 than with MKL on an AMD EPYC
+        (``benchmarks/gemm_backends.py --in-graph`` measures both on yours),
+        for ~60 % more compile time. Narrower layers keep MKL.
         ``threads="auto"`` (the default, on a CPU) times the eager AR step at
         1, 2, 4, ... up to ``torch.get_num_threads()`` threads, before
         compiling (compiled kernels keep the thread count they were built
@@ -225,8 +273,8 @@ class DiffusionSampler(TensorDictModuleBase):
         one graph gave 0-6 % more for 3-6x the compile time
         (``benchmarks/results/one_graph.md``).
 
-        The first call of each new input shape compiles (tens of seconds,
-        about a minute more with autotuning); every batch size is a shape of
+        The first call of each new input shape compiles (tens of seconds to
+        two minutes at the official size); every batch size is a shape of
         its own, and past Dynamo's recompile limit (8 graphs for this
         sampler) a call runs eager again. Only :meth:`sample` uses the
         compiled step (``loss`` stays eager); ``train()`` drops it, and new
@@ -264,10 +312,12 @@ class DiffusionSampler(TensorDictModuleBase):
         # On a CPU, Inductor's C++ wrapper calls the step's ~200 kernels from C++ instead of Python:
         # 10-16 % off a cached AR step at the official size, for ~40 % more compile time (one_graph.md).
         inductor = {"freezing": True, "cpp_wrapper": device == "cpu"}
-        if device == "cpu" and (autocast or any(p.dtype in (torch.bfloat16, torch.float16)
-                                                for p in self.parameters())):
+        low_precision = autocast or any(p.dtype in (torch.bfloat16, torch.float16) for p in self.parameters())
+        if device == "cpu":
             inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN",
                             autotune_num_choices_displayed=0, max_autotune_report_choices_stats=False)
+            _hook_autotuning()
+        cpp_gemm = device == "cpu" and not low_precision
         if device == "cpu":
             if threads == "auto":
                 self._compiled = None  # time the eager step
@@ -283,8 +333,12 @@ class DiffusionSampler(TensorDictModuleBase):
             # Inductor reads its config while it compiles, which happens inside the first call of a shape;
             # ``torch.compile(options=...)`` does not reach that stage (freezing would silently stay off).
             # ``sample`` enters this once per call, not per denoising step: a patch costs 15-30 us.
-            with torch._inductor.config.patch(**self._inductor), torch.autocast(device, dtype, enabled=autocast):
-                yield
+            token = _PREFER_CPP_GEMM.set(cpp_gemm)
+            try:
+                with torch._inductor.config.patch(**self._inductor), torch.autocast(device, dtype, enabled=autocast):
+                    yield
+            finally:
+                _PREFER_CPP_GEMM.reset(token)
 
         self._inductor = inductor  # read at the first call of each shape, when Inductor compiles
         self._compiled = (compiled, settings)  # not a submodule: the state dict stays as it was
