@@ -170,8 +170,12 @@ def _prefer_cpp_gemm(choices):
 def _hook_autotuning():
     global _HOOKED
     if not _HOOKED:
-        from torch._inductor.select_algorithm import add_preprocessing_fn
-
+        try:
+            from torch._inductor.select_algorithm import add_preprocessing_fn
+        except ImportError:  # a torch without the hook: its autotuner times the choices itself
+            log.warning("optimize_for_inference: this torch has no autotuning hook; float32 GEMM kernels are timed "
+                        "at the call instead of taking Inductor's C++ template")
+            return
         add_preprocessing_fn(_prefer_cpp_gemm)
         _HOOKED = True
 
