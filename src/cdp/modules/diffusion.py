@@ -317,12 +317,11 @@ class DiffusionSampler(TensorDictModuleBase):
         # 10-16 % off a cached AR step at the official size, for ~40 % more compile time (one_graph.md).
         inductor = {"freezing": True, "cpp_wrapper": device == "cpu"}
         low_precision = autocast or any(p.dtype in (torch.bfloat16, torch.float16) for p in self.parameters())
+        cpp_gemm = device == "cpu" and not low_precision  # float32: the template, untimed (_prefer_cpp_gemm)
         if device == "cpu":
             inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN",
                             autotune_num_choices_displayed=0, max_autotune_report_choices_stats=False)
             _hook_autotuning()
-        cpp_gemm = device == "cpu" and not low_precision
-        if device == "cpu":
             if threads == "auto":
                 self._compiled = None  # time the eager step
                 threads = choose_threads(steady_ar_step(self, batch_sizes[0] if batch_sizes else 1,
