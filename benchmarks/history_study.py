@@ -26,12 +26,16 @@ its own cosine schedule), so a point is what that budget gives, not a checkpoint
 
 Every finished run is written to ``results/history_study_runs.json`` at once (atomically), and a run's
 evaluations are kept as they end (in the work folder's ``partial/``), so an interrupted command continues
-where it stopped: a trained run's checkpoint is loaded again, not retrained, and its evaluations done are kept. Writes ``results/history_study.md``,
+where it stopped: a trained run's checkpoint is loaded again, not retrained, and its evaluations done are kept.
+Commands for different seeds may run side by side (``--seeds 1`` and ``--seeds 2`` at ``--threads 1`` each on a
+machine with cores to spare): each adds its runs to the record under a lock. Writes ``results/history_study.md``,
 ``history_study.png`` and ``history_study_budget.png``.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import math
 import statistics
@@ -275,11 +279,28 @@ def _evals(r):
     return [r["clean"], *(e for levels in r.get("degraded", {}).values() for e in levels.values())]
 
 
-def write_record(record: Path, runs: dict):
+@contextlib.contextmanager
+def locked(record: Path):
+    """Hold the record's lock: commands for other seeds may run beside this one (a machine with cores to
+    spare) and each must add its runs to the record as it is on disk, not to its own copy of it."""
     RESULTS.mkdir(parents=True, exist_ok=True)
+    with open(record.with_name(record.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield json.loads(record.read_text()) if record.exists() else {}
+
+
+def write_record(record: Path, runs: dict):
     tmp = record.with_name(record.name + ".tmp")
     tmp.write_text(json.dumps(runs, indent=1))
     tmp.replace(record)  # atomic: a killed run never leaves half a record
+
+
+def add_run(record: Path, key: str, run: dict) -> dict:
+    """The record on disk with ``run`` added under ``key``, written back; the whole record, for the report."""
+    with locked(record) as runs:
+        runs[key] = run
+        write_record(record, runs)
+    return runs
 
 
 # --- the report -----------------------------------------------------------------------------------------------
@@ -482,8 +503,10 @@ def main():
               "here (from the recorded runs' costs)")
         return
     for q in todo:
-        runs[run_key(*q)] = same_run(runs, *q, args) or run_one(*q, args)
-        write_record(record, runs)
+        with locked(record) as runs:
+            if run_key(*q) in runs:  # another command recorded it meanwhile
+                continue
+        runs = add_run(record, run_key(*q), same_run(runs, *q, args) or run_one(*q, args))
         partial_path(run_key(*q), args).unlink(missing_ok=True)  # recorded: its partial file is done with
         r = runs[run_key(*q)]
         print(run_key(*q), f"clean {r['clean']['success']:.2f}", flush=True)

@@ -335,3 +335,32 @@ def test_history_study_report_pairs_seeds_and_names_the_surviving_degradation(tm
     assert len(todo) == 6 and abs(hs.estimate(todo, runs, args) * 3600 - (3 * 150 + 6 * 13 * 20 * 0.5)) < 1e-6
     rf = hs.plan(Namespace(**{**vars(args), "suite": "robofactory"}))
     assert sorted({(q[2], q[5]) for q in rf}) == [("lift-barrier", 1500)] and len(rf) == 6
+
+
+def test_history_study_commands_for_other_seeds_add_to_the_record_on_disk(tmp_path, monkeypatch):
+    """Commands for other seeds side by side: each adds its runs to the record as it is on disk, under a lock,
+    so none drops the runs another recorded after it started."""
+    import json
+    import threading
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    import history_study as hs
+
+    monkeypatch.setattr(hs, "RESULTS", tmp_path)
+    record = tmp_path / "study_runs.json"
+    hs.add_run(record, "degraded/metaworld/reach/cdp/seed0/steps800", {"seed": 0})
+    hs.add_run(record, "degraded/metaworld/reach/cdp/seed1/steps800", {"seed": 1})
+    with hs.locked(record) as runs:
+        assert sorted(r["seed"] for r in runs.values()) == [0, 1]
+    # The lock excludes another writer (flock: each open() of the lock file is its own holder, threads too).
+    writer = threading.Thread(target=hs.add_run, args=(record, "degraded/metaworld/reach/dp/seed0/steps800",
+                                                       {"seed": 2}))
+    with hs.locked(record):
+        writer.start()
+        writer.join(timeout=1.0)
+        assert writer.is_alive(), "the second writer did not wait for the lock"
+        assert len(json.loads(record.read_text())) == 2
+    writer.join(timeout=60)
+    assert not writer.is_alive()
+    with hs.locked(record) as runs:
+        assert sorted(r["seed"] for r in runs.values()) == [0, 1, 2]
