@@ -7,7 +7,9 @@ import torch
 
 from cdp import CDPConfig
 
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# The cores this process may run on (taskset, a container's cpuset), not the machine's: more threads than
+# cores and small ops wait for threads that are not running.
+torch.set_num_threads(max(1, min(2, len(os.sched_getaffinity(0)))))
 THREADS = torch.get_num_threads()
 
 

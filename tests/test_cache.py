@@ -148,12 +148,11 @@ def test_bfloat16_sampler_tracks_float32():
         torch.testing.assert_close(a.float(), b, atol=0.25, rtol=0, msg=f"AR step {k}")
 
 
-@pytest.mark.parametrize("how", ["bf16 module", "dtype argument"])
-def test_optimize_for_inference_bfloat16_tracks_float32(how):
+def test_optimize_for_inference_bfloat16_tracks_float32():
     """bfloat16 on a CPU takes the autotuned path (Inductor's GEMM template): still float32's actions.
 
-    With ``optimize_for_inference(torch.bfloat16)`` the module and all tensors
-    in and out stay float32; only the compiled step computes in bfloat16.
+    With ``optimize_for_inference(torch.bfloat16)`` (the one bfloat16 path) the module and all tensors in and
+    out stay float32; only the compiled step computes in bfloat16.
     """
     cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, n_heads=4,
                     cyclic_period=16, num_inference_steps=3)
@@ -161,15 +160,11 @@ def test_optimize_for_inference_bfloat16_tracks_float32(how):
     sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
     ref, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)
     low = copy.deepcopy(sampler)
-    if how == "bf16 module":
-        low.to(torch.bfloat16).optimize_for_inference()
-        dtype = torch.bfloat16
-    else:
-        low.optimize_for_inference(torch.bfloat16)
-        dtype = torch.float32
-        assert all(p.dtype == torch.float32 for p in low.parameters())
-        with pytest.raises(ValueError, match="dtype"):
-            copy.deepcopy(sampler).optimize_for_inference(torch.int8)
+    low.optimize_for_inference(torch.bfloat16)
+    dtype = torch.float32
+    assert all(p.dtype == torch.float32 for p in low.parameters())
+    with pytest.raises(ValueError, match="dtype"):
+        copy.deepcopy(sampler).optimize_for_inference(torch.int8)
     got, _ = run_ar_steps(low, cfg, 2, use_cache=True, dtype=dtype)
     for k, (a, b) in enumerate(zip(got, ref)):
         assert a.dtype == dtype and torch.isfinite(a).all()

@@ -12,6 +12,7 @@ Keys, the same for every task:
 """
 from __future__ import annotations
 
+import functools
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -137,6 +138,20 @@ def _chain(env):
         env = getattr(env, "env", None)
 
 
+@functools.lru_cache(maxsize=64)
+def _mt1(name: str, seed: int):
+    """MetaWorld's MT1 benchmark of a task: its 50 goal layouts, a function of (task, seed) alone. Building it
+    resets a scratch env ~100 times (~2.5 s, half of a 60-step evaluation episode's cost), so every env made
+    for the same task and seed in a process shares one (its tasks are immutable records)."""
+    import warnings
+
+    import metaworld
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return metaworld.MT1(name, seed=seed)
+
+
 def make_metaworld_gym(task: str, obs: str = "state", seed: int = 0, terminate_on_success: bool = False,
                        **kwargs) -> gym.Env:
     import metaworld  # noqa: F401  (registers the Meta-World/* ids)
@@ -148,8 +163,13 @@ def make_metaworld_gym(task: str, obs: str = "state", seed: int = 0, terminate_o
                          f"{', '.join(sorted(n.removesuffix('-v3') for n in ALL_V3_ENVIRONMENTS))}")
     import warnings
 
+    from metaworld import _init_each_env
+
+    name = f"{task}-v3"
+    benchmark = _mt1(name, seed)
+    # What gym.make("Meta-World/MT1", ...) builds, from the shared benchmark instead of a new one.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        env = gym.make("Meta-World/MT1", env_name=f"{task}-v3", seed=seed, disable_env_checker=True,
-                       terminate_on_success=terminate_on_success)
+        env = _init_each_env(env_cls=benchmark.train_classes[name], tasks=list(benchmark.train_tasks), seed=seed,
+                             num_tasks=1, terminate_on_success=terminate_on_success)
     return MetaWorldObservations(env, obs=obs, **kwargs)
