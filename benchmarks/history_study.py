@@ -15,7 +15,7 @@ three levels (``LEVELS``, in ``cdp eval --degrade`` syntax), with the same evalu
 degradations' own randomness is the same for both methods. A comparison survives when the paired
 difference over seeds is beyond Student's t at 95 % (paper_table.py's test: 4.3 standard errors with
 3 seeds). Each CDP checkpoint also gets the history-use diagnostic (``cdp.diagnose.history_use``) on
-windows of held-out demonstrations (another seed's episodes).
+windows of held-out demonstrations (episodes no seed trains on).
 
 MetaWorld runs use the paper-table budget (paper_table.py: 10 demonstrations, width 128, 4 layers,
 800 steps at batch 32). The Lift Barrier suite uses Table 1's recorded settings (robofactory.py:
@@ -104,6 +104,21 @@ def robofactory_args(args):
     return ns
 
 
+def lift_barrier_held_out(seed: int, args):
+    """A few Lift Barrier demonstrations (128-point clouds) that no seed trains on, for the diagnostic's windows:
+    ``--held-out`` episodes from seed 10000 + seed (the training demonstrations start at the seed itself)."""
+    import robofactory
+    from cdp.data import DemoDataset, collect_demos
+
+    rf = robofactory_args(args)
+    path = args.work / "data" / f"lift-barrier-point_cloud{robofactory.TABLE_POINTS}-heldout-seed{seed}"
+    if not (path / "meta.json").exists() or DemoDataset.load(path).n_episodes < args.held_out:
+        collect_demos("robofactory/lift-barrier", "point_cloud", episodes=args.held_out, seed=10_000 + seed,
+                      max_steps=robofactory.demo_cap("lift-barrier", rf), out=path, progress=False,
+                      num_points=robofactory.TABLE_POINTS)
+    return DemoDataset.load(path)
+
+
 def _table_run_dir(rf, kind, seed) -> Path:
     """robofactory.py's folder of Table 1's Lift Barrier point-cloud run (its naming, kept in step with it)."""
     import robofactory
@@ -183,11 +198,8 @@ def _diagnose(policy, suite, task, seed, args) -> dict:
 
     if suite == "metaworld":
         data = metaworld_data(task, seed, args, held_out=True)
-    else:  # Lift Barrier demonstrations are minutes each: the windows of another seed's Table 1 data
-        import robofactory
-
-        rf = robofactory_args(args)
-        data = robofactory.dataset("lift-barrier", "point_cloud", robofactory.TABLE_POINTS, (seed + 1) % 3, rf)
+    else:
+        data = lift_barrier_held_out(seed, args)
     r = history_use(policy, data, windows=args.windows, seed=seed)
     return {k: r[k] for k in ("loss", "loss_gap", "action_change", "windows", "shift") if k in r}
 

@@ -156,11 +156,18 @@ def test_a_simulator_added_in_one_file_runs_collect_train_eval(tmp_path):
     assert proc.returncode == 2 and "unknown env 'dexart/laptop'" in proc.stderr
 
 
-def test_every_reliable_metaworld_task_is_registered_and_steps():
+def test_every_reliable_metaworld_task_is_registered_and_steps(monkeypatch, request):
     import json
     from pathlib import Path
 
+    import metaworld
+
     import cdp.envs.metaworld as mw
+
+    # Each task's MT1 benchmark samples 50 goal layouts (~3 s a task); two are enough to build and step it.
+    monkeypatch.setattr(metaworld, "_N_GOALS", 2)
+    mw._mt1.cache_clear()
+    request.addfinalizer(mw._mt1.cache_clear)  # the 2-goal benchmarks must not serve later tests
 
     table = json.loads((Path(mw.__file__).with_name("metaworld_experts.json")).read_text())
     reliable = {r["task"] for r in table["tasks"] if r["successes"] >= table["reliable"] * r["seeds"]}
