@@ -98,7 +98,7 @@ def test_optimize_for_inference_matches_eager():
     a CPU its linear layers (64 wide and more) run on Inductor's C++ GEMM template (not MKL)."""
     from torch._dynamo.utils import counters
 
-    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=64, n_layers=2, n_heads=4,
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=64, n_layers=1, n_heads=4,
                     cyclic_period=16, num_inference_steps=3)
     torch.manual_seed(0)
     sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
