@@ -9,7 +9,8 @@ from cdp import CDPConfig
 
 # The cores this process may run on (taskset, a container's cpuset), not the machine's: more threads than
 # cores and small ops wait for threads that are not running.
-torch.set_num_threads(max(1, min(2, len(os.sched_getaffinity(0)))))
+_CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1  # macOS: none
+torch.set_num_threads(max(1, min(2, _CORES)))
 THREADS = torch.get_num_threads()
 
 

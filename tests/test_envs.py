@@ -156,6 +156,43 @@ def test_a_simulator_added_in_one_file_runs_collect_train_eval(tmp_path):
     assert proc.returncode == 2 and "unknown env 'dexart/laptop'" in proc.stderr
 
 
+def test_metaworld_envs_sharing_a_benchmark_step_as_gym_make_builds_them_and_apart():
+    """Envs of one task and seed share MetaWorld's MT1 benchmark (its goal layouts): each still steps exactly as
+    ``gym.make("Meta-World/MT1", ...)``'s env does, and stepping one leaves the other as it was."""
+    import warnings
+
+    import gymnasium as gym
+    import metaworld  # noqa: F401  (registers the Meta-World/* ids)
+    import numpy as np
+
+    from cdp.envs.metaworld import MetaWorldObservations, make_metaworld_gym
+
+    def run(env, actions, resets=(0, 7)):
+        out = []
+        for k, a in enumerate(actions):
+            if k in resets:
+                obs, _ = env.reset(seed=5) if k == 0 else env.reset()
+                out.append(obs["observation"])
+            obs, reward, *_ = env.step(a)
+            out += [obs["observation"], np.array([reward])]
+        return np.concatenate(out)
+
+    actions = np.random.default_rng(0).uniform(-1, 1, (14, 4)).astype(np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = MetaWorldObservations(gym.make("Meta-World/MT1", env_name="reach-v3", seed=3, disable_env_checker=True))
+    a, b = make_metaworld_gym("reach", seed=3), make_metaworld_gym("reach", seed=3)
+    expected = run(ref, actions)
+    a.reset(seed=5)
+    for act in actions[::-1]:  # a moves and changes its layout while b has not started
+        a.step(act)
+    a.reset()
+    np.testing.assert_array_equal(run(b, actions), expected)
+    np.testing.assert_array_equal(run(a, actions), expected)
+    other = make_metaworld_gym("reach", seed=4)
+    assert not np.array_equal(run(other, actions), expected)  # another seed: other layouts
+
+
 def test_every_reliable_metaworld_task_is_registered_and_steps(monkeypatch, request):
     import json
     from pathlib import Path
