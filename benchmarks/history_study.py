@@ -70,9 +70,14 @@ def run_key(study, suite, task, kind, seed, steps) -> str:
 # --- the suites: data, model and evaluation of each -----------------------------------------------------------
 
 
-def metaworld_model(kind: str) -> dict:
+def metaworld_model(kind: str, quick: bool = False) -> dict:
+    """The paper table's model; ``quick`` (the test suite) a tiny one of the same shape of settings, where the
+    paper table's 4 layers at width 128 spent most of the quick study's minutes in evaluation."""
     import paper_table
 
+    if quick:
+        return dict(history=0 if kind == "dp" else 8, n_valid=8, n_redundant=4, chunk=4, history_noise=1 / 6,
+                    d_model=32, n_layers=1, n_heads=4, cyclic_period=32, dropout=0.1, num_inference_steps=3)
     return paper_table.model_config(kind)
 
 
@@ -176,7 +181,7 @@ def _train(suite, task, kind, seed, steps, args):
         source = "trained again with Table 1's recorded settings"
     else:
         ds = metaworld_data(task, seed, args)
-        model = metaworld_model(kind)
+        model = metaworld_model(kind, args.quick)
         tcfg = dict(steps=steps, batch_size=args.batch_size, lr=args.lr)
         source = "trained here"
     run_dir = args.work / "runs" / f"{task}-{kind}-seed{seed}-steps{tcfg['steps']}"

@@ -1,5 +1,6 @@
 """The exact cache: cached and uncached sampling give the same actions over AR steps."""
 import copy
+import warnings
 
 import pytest
 import torch
@@ -93,38 +94,63 @@ def test_history_changes_the_actions():
     torch.testing.assert_close(c, d, atol=1e-6, rtol=0)
 
 
-def test_optimize_for_inference_matches_eager():
-    """The compiled, weight-frozen sampler gives the eager sampler's actions, cached and uncached; in float32 on
-    a CPU its linear layers (64 wide and more) run on Inductor's C++ GEMM template (not MKL)."""
+def test_optimized_samplers_match_eager_each_with_graphs_of_its_own_compiled_at_the_call(caplog):
+    """The compiled, weight-frozen sampler gives the eager sampler's actions over AR steps; in float32 on a CPU
+    its linear layers (64 wide and more) run on Inductor's C++ GEMM template (not MKL). Each optimised sampler
+    compiles graphs of its own (Dynamo counts its recompile limit per code object: a second sampler sharing the
+    first one's would find the limit reached and run eager); ``batch_sizes`` compiles at the call, logged, and a
+    shape past the limit warns and runs eager. (One test: each compile takes tens of seconds on CI's CPUs; the
+    compiled uncached step is checked in test_modules.py, the bfloat16 one below.)"""
+    import logging
+
     from torch._dynamo.utils import counters
 
+    from cdp.modules import steady_ar_step
+
     cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=64, n_layers=1, n_heads=4,
-                    cyclic_period=16, num_inference_steps=3)
+                    cyclic_period=16, num_inference_steps=2)
     torch.manual_seed(0)
     sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
     keys = set(sampler.state_dict())
-    eager = {c: run_ar_steps(sampler, cfg, 3, use_cache=c)[0] for c in (True, False)}
-    sampler.optimize_for_inference()
-    counters.clear()
-    with torch._inductor.config.patch(fx_graph_cache=False):  # generate the kernels here, not from disk
-        run_ar_steps(sampler, cfg, 2, use_cache=True)
-    # The template's kernels: at least one per linear layer 64 wide or more, over the cached step's two graphs
-    # (MKL's path: 0; the action embedding and head, 3 -> 64 and 64 -> 3, keep MKL).
-    n_linear = sum(isinstance(m, torch.nn.Linear) and min(m.in_features, m.out_features) >= 64
-                   for m in sampler.transformer.modules())
-    assert counters["inductor"]["cpp_templated_kernel_counter"] >= n_linear, dict(counters["inductor"])
-    assert set(sampler.state_dict()) == keys, "the compiled step must not enter the state dict"
-    for use_cache, ref in eager.items():
-        got, _ = run_ar_steps(sampler, cfg, 3, use_cache=use_cache)
-        for k, (a, b) in enumerate(zip(got, ref)):
-            torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=f"use_cache={use_cache}, AR step {k}")
-    # A second sampler of the class compiles graphs of its own (its weights are baked in): the next test.
+    eager, _ = run_ar_steps(sampler, cfg, 3, use_cache=True)
+    with torch._dynamo.config.patch(recompile_limit=2):  # an AR step's two graphs: the first denoising step, the rest
+        sampler.optimize_for_inference()
+        counters.clear()
+        with torch._inductor.config.patch(fx_graph_cache=False):  # generate the kernels here, not from disk
+            got, _ = run_ar_steps(sampler, cfg, 3, use_cache=True)
+        assert counters["stats"]["unique_graphs"] == 2
+        # The template's kernels: at least one per linear layer 64 wide or more (MKL's path: 0; the action
+        # embedding and head, 3 -> 64 and 64 -> 3, keep MKL).
+        n_linear = sum(isinstance(m, torch.nn.Linear) and min(m.in_features, m.out_features) >= 64
+                       for m in sampler.transformer.modules())
+        assert counters["inductor"]["cpp_templated_kernel_counter"] >= n_linear, dict(counters["inductor"])
+        assert set(sampler.state_dict()) == keys, "the compiled step must not enter the state dict"
+        for k, (a, b) in enumerate(zip(got, eager)):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=f"AR step {k}")
+
+        # A second sampler of the class, its own weights, optimised for the actor's batch of 2 at the call.
+        small = cfg.replace(d_model=16, n_heads=2)
+        torch.manual_seed(1)
+        other = trained_looking(DiffusionSampler(action_dim=3, config=small)).eval()
+        own = {B: steady_ar_step(other, B)()[0] for B in (2, 3)}
+        with caplog.at_level(logging.INFO, logger="cdp.modules.diffusion"):
+            other.optimize_for_inference(batch_sizes=(2,))
+        assert "compiling the denoising step for batch 2, history 8, 4 cached slots (2 graph(s))" in caplog.text
+        assert "compiled for batch 2 in" in caplog.text
+        graphs = counters["stats"]["unique_graphs"]
+        assert graphs == 4, "the second sampler ran eager: it shares the first one's recompile limit"
+        out, _ = steady_ar_step(other, 2)()  # the actor's call at that shape: no new graph
+        assert counters["stats"]["unique_graphs"] == graphs
+        torch.testing.assert_close(out, own[2], atol=1e-5, rtol=0)  # its weights, not the first sampler's
+        with pytest.warns(UserWarning, match="past Dynamo's recompile"):
+            out, _ = steady_ar_step(other, 3)()
+        torch.testing.assert_close(out, own[3], atol=1e-5, rtol=0)
     # Frozen weights go stale in training: train() drops the compiled step, and sampling is eager again.
     sampler.train().eval()
     with torch.no_grad():
         sampler.transformer.action_out.bias.add_(1.0)
     moved, _ = run_ar_steps(sampler, cfg, 1, use_cache=True)
-    assert (moved[0] - eager[True][0]).abs().max() > 1e-3
+    assert (moved[0] - eager[0]).abs().max() > 1e-3
 
 
 def test_bfloat16_sampler_tracks_float32():
@@ -149,18 +175,24 @@ def test_bfloat16_sampler_tracks_float32():
 
 
 def test_optimize_for_inference_bfloat16_tracks_float32():
-    """bfloat16 on a CPU takes the autotuned path (Inductor's GEMM template): still float32's actions.
+    """The compiled bfloat16 step gives float32's actions to bfloat16's rounding.
 
     With ``optimize_for_inference(torch.bfloat16)`` (the one bfloat16 path) the module and all tensors in and
-    out stay float32; only the compiled step computes in bfloat16.
+    out stay float32; only the compiled step computes in bfloat16. On a CPU with native bfloat16 its GEMMs are
+    autotuned at the call; without (CI's CPUs so far) they stay on oneDNN and it warns.
     """
+    from cdp.modules.diffusion import _native_bf16
+
     cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, n_heads=4,
                     cyclic_period=16, num_inference_steps=3)
     torch.manual_seed(0)
     sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
     ref, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)
     low = copy.deepcopy(sampler)
-    low.optimize_for_inference(torch.bfloat16)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        low.optimize_for_inference(torch.bfloat16)
+    assert any("no native bfloat16" in str(w.message) for w in caught) == (not _native_bf16())
     dtype = torch.float32
     assert all(p.dtype == torch.float32 for p in low.parameters())
     with pytest.raises(ValueError, match="dtype"):
@@ -174,55 +206,6 @@ def test_optimize_for_inference_bfloat16_tracks_float32():
         # be ~1 off, and exact float32 (bfloat16 silently not applied) < 1e-5.
         err = (a.float() - b).abs().max().item()
         assert 1e-4 < err < 5e-2, f"AR step {k}: {err}"
-
-
-def test_each_optimised_sampler_compiles_its_own_graphs():
-    """Dynamo's recompile limit counts graphs per code object: optimised samplers must not share one.
-
-    With the limit at 2, a second sampler sharing the first one's code object
-    would find the limit reached and run eager, compiling nothing.
-    """
-    from torch._dynamo.utils import counters
-
-    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=16, n_layers=1, n_heads=2,
-                    cyclic_period=16, num_inference_steps=2)
-    with torch._dynamo.config.patch(recompile_limit=2):
-        for seed in range(2):
-            torch.manual_seed(seed)
-            sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
-            eager, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)
-            sampler.optimize_for_inference()
-            before = counters["stats"]["unique_graphs"]
-            got, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)  # two graphs: the first denoising step, the rest
-            assert counters["stats"]["unique_graphs"] - before == 2, f"sampler {seed} ran eager"
-            for k, (a, b) in enumerate(zip(got, eager)):  # its own weights, not the first sampler's baked-in ones
-                torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=f"sampler {seed}, AR step {k}")
-
-
-def test_optimize_for_inference_compiles_at_the_call_and_says_when_a_shape_runs_eager(caplog):
-    """``batch_sizes`` compiles the graphs the actor's AR step runs, logged; a shape past the limit warns."""
-    import logging
-
-    from torch._dynamo.utils import counters
-
-    from cdp.modules import steady_ar_step
-
-    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, n_heads=4,
-                    cyclic_period=16, num_inference_steps=3)
-    torch.manual_seed(0)
-    sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
-    eager = {B: steady_ar_step(sampler, B)()[0] for B in (2, 3)}
-    with caplog.at_level(logging.INFO, logger="cdp.modules.diffusion"):
-        sampler.optimize_for_inference(batch_sizes=(2,))
-    assert "compiling the denoising step for batch 2, history 8, 4 cached slots (2 graph(s))" in caplog.text
-    assert "compiled for batch 2 in" in caplog.text
-    graphs = counters["stats"]["unique_graphs"]
-    got, _ = steady_ar_step(sampler, 2)()  # the actor's call at that shape: no new graph
-    assert counters["stats"]["unique_graphs"] == graphs
-    torch.testing.assert_close(got, eager[2], atol=1e-5, rtol=0)
-    with torch._dynamo.config.patch(recompile_limit=3), pytest.warns(UserWarning, match="past Dynamo's recompile"):
-        got, _ = steady_ar_step(sampler, 3)()
-    torch.testing.assert_close(got, eager[3], atol=1e-5, rtol=0)
 
 
 def test_threads_are_chosen_by_measurement_fewest_within_ten_percent():

@@ -146,7 +146,7 @@ def test_bf16_autocast_and_compiled_loss_track_float32():
 
     from helpers import window_batch
 
-    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, n_heads=4,
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, n_heads=4,
                     cyclic_period=16, dropout=0.0)
     torch.manual_seed(0)
     policy = CausalDiffusionPolicy.from_specs(Composite(observation=Unbounded(shape=(2, 5))), Unbounded(shape=(3,)),

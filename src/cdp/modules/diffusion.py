@@ -129,9 +129,17 @@ class NoiseSchedule(nn.Module):
 
 
 def _native_bf16() -> bool:
-    """Whether the CPU computes bfloat16 natively (what oneDNN's bfloat16 kernels need)."""
-    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
-    return bool(check()) if check is not None else True  # unknown: do not warn
+    """Whether the CPU computes bfloat16 natively: AVX-512 BF16, AMX or AVX-NE-CONVERT. (oneDNN's own check,
+    ``torch.ops.mkldnn._is_mkldnn_bf16_supported``, says yes for any AVX-512 CPU, where bfloat16 is emulated.)"""
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    if any(check is not None and check() for check in checks):
+        return True
+    try:
+        with open("/proc/cpuinfo") as f:
+            return " avx_ne_convert" in f.read(1 << 16)
+    except OSError:  # not Linux: what oneDNN says, or unknown (do not warn)
+        check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+        return bool(check()) if check is not None else True
 
 
 # Set while an optimised float32 step compiles on a CPU: its GEMMs then take Inductor's C++ template.
@@ -246,14 +254,17 @@ class DiffusionSampler(TensorDictModuleBase):
         bfloat16 takes the same path.)
 
         Kernels and threads are chosen on this machine, by measurement. In
-        low precision on a CPU every linear layer is autotuned at the call
-        (Inductor's ``max_autotune``): each GEMM shape is timed on oneDNN and
-        on Inductor's C++ GEMM template and the faster is compiled in
-        (Inductor caches the timings on disk). At a few rows oneDNN's
-        bfloat16 linear has a fixed cost of ~30 us a call, the template's AMX
-        micro-kernel 4-15 us, so on an AMX CPU bfloat16 steps ran 1.5x faster
-        than float32's; on an AVX2-only CPU bfloat16 ran slower whatever the
-        kernel (``benchmarks/results/gemm_backends.md``). In float32 on a CPU
+        low precision on a CPU with native bfloat16 (AVX-512 BF16, AMX) every
+        linear layer is autotuned at the call (Inductor's ``max_autotune``):
+        each GEMM shape is timed on oneDNN and on Inductor's C++ GEMM template
+        and the faster is compiled in (Inductor caches the timings on disk).
+        At a few rows oneDNN's bfloat16 linear has a fixed cost of ~30 us a
+        call, the template's AMX micro-kernel 4-15 us, so on an AMX CPU
+        bfloat16 steps ran 1.5x faster than float32's; on a CPU without
+        (AVX2, or AVX-512 without BF16) bfloat16 ran slower whatever the
+        kernel (``benchmarks/results/gemm_backends.md``), so there it warns and
+        its GEMMs stay on oneDNN, untimed: autotuning took 4-8 minutes at the
+        call for a one-layer test model on such a CPU. In float32 on a CPU
         every linear layer with a frozen weight, at least 64 wide, takes
         Inductor's C++ GEMM template, untimed: timed alone (weights hot in
         cache) MKL's packed kernel looks faster at a few rows, but inside the
@@ -318,10 +329,14 @@ class DiffusionSampler(TensorDictModuleBase):
         inductor = {"freezing": True, "cpp_wrapper": device == "cpu"}
         low_precision = autocast or any(p.dtype in (torch.bfloat16, torch.float16) for p in self.parameters())
         cpp_gemm = device == "cpu" and not low_precision  # float32: the template, untimed (_prefer_cpp_gemm)
-        if device == "cpu":
+        # Without native bfloat16 the step is slower than float32's whatever the kernel: autotuning there (every
+        # GEMM's choices compiled and timed, minutes at the call) buys nothing, so its GEMMs stay on oneDNN.
+        emulated = device == "cpu" and low_precision and not _native_bf16()
+        if device == "cpu" and not emulated:
             inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN",
                             autotune_num_choices_displayed=0, max_autotune_report_choices_stats=False)
             _hook_autotuning()
+        if device == "cpu":
             if threads == "auto":
                 self._compiled = None  # time the eager step
                 threads = choose_threads(steady_ar_step(self, batch_sizes[0] if batch_sizes else 1,
