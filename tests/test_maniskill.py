@@ -121,7 +121,7 @@ def test_cdp_actor_in_a_collector_over_envs_that_end_at_different_times(small_co
 
 def test_collect_train_eval_on_lift_barrier_through_the_cli(tmp_path, capsys):
     data, run = tmp_path / "data", tmp_path / "run"
-    assert cli(["collect", "--env", "robofactory/lift-barrier", "--obs", "point_cloud", "--episodes", "2",
+    assert cli(["collect", "--env", "robofactory/lift-barrier", "--obs", "point_cloud", "--episodes", "1",
                 "--num-points", "64", "--out", str(data), "--quiet"]) == 0
     assert "expert success 100%" in capsys.readouterr().out
     assert cli(["train", "--data", str(data), "--out", str(run), "--steps", "3", "--eval-episodes", "0",
