@@ -58,8 +58,8 @@ def main():
     for K in ([10] if args.quick else [10, 100]):
         cfg = CDPConfig(history=32, chunk=8, n_valid=8, n_redundant=0, n_heads=4, cyclic_period=40,
                         num_inference_steps=K, dropout=0.0, **size)
-        # --quick leaves out the bf16 compile (autotuned; tests/test_cache.py checks that path).
-        settings = ((False, torch.float32), (True, torch.float32)) + (() if args.quick else ((True, torch.bfloat16),))
+        # --quick leaves out the compiled steps (a minute of compiling on CI's CPUs; tests/test_cache.py checks them).
+        settings = ((False, torch.float32),) + (() if args.quick else ((True, torch.float32), (True, torch.bfloat16)))
         for optimized, dtype in settings:
             cached, uncached = measure(cfg, 1, rounds, iters, optimized, dtype)
             name = ("official size" + (", optimize_for_inference" if optimized else "")
