@@ -87,6 +87,17 @@ def _run_cli(*args):
     return subprocess.run([sys.executable, "-m", "cdp.cli", *args], capture_output=True, text=True, timeout=300)
 
 
+def _in_process(capsys):
+    """``_run_cli`` in this process (each subprocess spends ~12 s importing on CI's CPUs): an exception that
+    escaped ``main`` would fail the test here as its traceback fails it there."""
+    def run(*args):
+        capsys.readouterr()
+        code = cli(list(args))
+        out = capsys.readouterr()
+        return subprocess.CompletedProcess(args, code, out.out, out.err)
+    return run
+
+
 def _assert_one_line_error(proc, *needles):
     assert proc.returncode != 0
     err = proc.stderr.strip().splitlines()
@@ -96,23 +107,25 @@ def _assert_one_line_error(proc, *needles):
         assert needle in proc.stderr, proc.stderr
 
 
-def test_cli_errors_are_one_clear_line(reach_data, tmp_path):
+def test_cli_errors_are_one_clear_line(reach_data, tmp_path, capsys):
+    # The first through ``python -m cdp.cli``, as a user runs it; the rest in this process.
     _assert_one_line_error(_run_cli("train", "--env", "metaworld/reach", "--data", str(tmp_path / "nope"), "--out",
                                     str(tmp_path / "r")), "no such dataset folder", "nope")
-    _assert_one_line_error(_run_cli("train", "--env", "metaworld/fly", "--data", str(reach_data), "--out",
-                                    str(tmp_path / "r")), "unknown env 'metaworld/fly'")
-    _assert_one_line_error(_run_cli("train", "--preset", "moonwalk", "--data", str(reach_data), "--out",
-                                    str(tmp_path / "r")), "unknown preset 'moonwalk'")
+    run = _in_process(capsys)
+    _assert_one_line_error(run("train", "--env", "metaworld/fly", "--data", str(reach_data), "--out",
+                               str(tmp_path / "r")), "unknown env 'metaworld/fly'")
+    _assert_one_line_error(run("train", "--preset", "moonwalk", "--data", str(reach_data), "--out",
+                               str(tmp_path / "r")), "unknown preset 'moonwalk'")
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"\x00garbage")
-    _assert_one_line_error(_run_cli("eval", "--checkpoint", str(bad)), "bad.pt is not a readable cdp checkpoint")
+    _assert_one_line_error(run("eval", "--checkpoint", str(bad)), "bad.pt is not a readable cdp checkpoint")
     # A dataset whose actions do not fit the env.
     n = 12
     frames = TensorDict(observation=torch.randn(n, 39), action=torch.randn(n, 3), episode=torch.zeros(n, dtype=torch.long),
                         step=torch.arange(n), success=torch.ones(n, 1, dtype=torch.bool), batch_size=[n])
     DemoDataset(frames, {"env": "metaworld/reach", "obs": "state", "obs_keys": ["observation"]}).save(tmp_path / "a3")
-    _assert_one_line_error(_run_cli("train", "--env", "metaworld/reach", "--data", str(tmp_path / "a3"), "--out",
-                                    str(tmp_path / "r")), "3-d actions", "acts in 4")
+    _assert_one_line_error(run("train", "--env", "metaworld/reach", "--data", str(tmp_path / "a3"), "--out",
+                               str(tmp_path / "r")), "3-d actions", "acts in 4")
 
 
 def test_image_task_logs_a_rollout_video(tmp_path):
