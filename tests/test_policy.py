@@ -22,8 +22,9 @@ def test_loss_falls_and_policy_overfits_a_tiny_dataset(small_config):
     targets' variance: targets are uniform on [-1, 1], variance 1/3. We ask
     the sampled chunk's MSE (5 DDIM steps from fresh noise) to fall below
     0.06, more than 5x under that, which only a policy that learned the map
-    from observation to chunk reaches (runs here end between 0.01 and 0.04,
-    depending on thread count and so on float summation order).
+    from observation to chunk reaches (800 steps end near 0.03, 1200 near
+    0.01; the summation order, and so the exact value, varies with the
+    thread count).
     """
     torch.manual_seed(0)
     cfg = small_config
@@ -32,7 +33,7 @@ def test_loss_falls_and_policy_overfits_a_tiny_dataset(small_config):
     batch = window_batch(cfg, {"observation": (5,)}, 3, B=8, generator=g)
     opt = torch.optim.AdamW(policy.parameters(), lr=2e-3)
     losses = []
-    for _ in range(1200):
+    for _ in range(800):
         loss = policy.loss(batch)["loss"]
         opt.zero_grad()
         loss.backward()
