@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import functools
 import logging
 import math
 import time
@@ -128,6 +129,7 @@ class NoiseSchedule(nn.Module):
         return (a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps).to(dtype)
 
 
+@functools.lru_cache(maxsize=None)  # the CPU does not change; /proc/cpuinfo is read once
 def _native_bf16() -> bool:
     """Whether the CPU computes bfloat16 natively: AVX-512 BF16, AMX or AVX-NE-CONVERT. (oneDNN's own check,
     ``torch.ops.mkldnn._is_mkldnn_bf16_supported``, says yes for any AVX-512 CPU, where bfloat16 is emulated.)"""
@@ -320,18 +322,19 @@ class DiffusionSampler(TensorDictModuleBase):
                                  options={"guard_filter_fn": _identity_guards})
         device = self.schedule.alphas_cumprod.device.type  # a buffer: it moves with the module
         autocast = dtype in (torch.bfloat16, torch.float16)
-        if device == "cpu" and dtype == torch.bfloat16 and not _native_bf16():
+        # Without native bfloat16 the step is slower than float32's whatever the kernel: autotuning there (every
+        # GEMM's choices compiled and timed, minutes at the call) buys nothing, so its GEMMs stay on oneDNN.
+        low_precision = autocast or any(p.dtype in (torch.bfloat16, torch.float16) for p in self.parameters())
+        emulated = device == "cpu" and low_precision and not _native_bf16()
+        if emulated and dtype == torch.bfloat16:
             warnings.warn("optimize_for_inference(torch.bfloat16): this CPU has no native bfloat16 (no AVX-512 BF16, "
                           "AMX or AVX-NE-CONVERT), where bfloat16 GEMMs ran 1.5-10x slower than float32's "
-                          "(benchmarks/results/gemm_backends.md): float32 (dtype=None) is faster here", stacklevel=2)
+                          "(benchmarks/results/gemm_backends.md), so they are not autotuned: float32 (dtype=None) "
+                          "is faster here", stacklevel=2)
         # On a CPU, Inductor's C++ wrapper calls the step's ~200 kernels from C++ instead of Python:
         # 10-16 % off a cached AR step at the official size, for ~40 % more compile time (one_graph.md).
         inductor = {"freezing": True, "cpp_wrapper": device == "cpu"}
-        low_precision = autocast or any(p.dtype in (torch.bfloat16, torch.float16) for p in self.parameters())
         cpp_gemm = device == "cpu" and not low_precision  # float32: the template, untimed (_prefer_cpp_gemm)
-        # Without native bfloat16 the step is slower than float32's whatever the kernel: autotuning there (every
-        # GEMM's choices compiled and timed, minutes at the call) buys nothing, so its GEMMs stay on oneDNN.
-        emulated = device == "cpu" and low_precision and not _native_bf16()
         if device == "cpu" and not emulated:
             inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN",
                             autotune_num_choices_displayed=0, max_autotune_report_choices_stats=False)
