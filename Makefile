@@ -25,9 +25,9 @@ install: $(BIN)/.installed vulkan
 quickstart: install
 	$(BIN)/cdp quickstart --out outputs/quickstart
 
-## The test suite (what CI runs).
+## The test suite (what CI runs): one pytest-xdist worker a core (up to 4), each pinned to its core (tests/conftest.py).
 test: install
-	CDP_TUTORIAL_SMALL=1 $(BIN)/python -m pytest -q --durations=25 tests src/cdp --doctest-modules --nbmake tutorials
+	CDP_TUTORIAL_SMALL=1 $(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist worksteal --durations=25 tests src/cdp --doctest-modules --nbmake tutorials
 
 test-fast: install
 	$(BIN)/python -m pytest -q tests -m "not slow"

@@ -34,10 +34,22 @@ def cpu_isa() -> str:
     return " / ".join(have) or "no AVX2"
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (taskset, a container's cpuset, a test worker's share)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def set_threads(n: int) -> int:
+    """torch's intra-op threads: ``n``, but no more than the usable cores (a thread more than the cores makes
+    every small op wait for one that is not running). Returns the count set."""
+    torch.set_num_threads(max(1, min(n, usable_cores())))
+    return torch.get_num_threads()
+
+
 def header(dtype: str = "float32") -> str:
     cmd = " ".join([Path(sys.executable).name, *sys.argv])
     return (f"- command: `{cmd}`\n- torch {torch.__version__}, threads {torch.get_num_threads()}, dtype {dtype}\n"
-            f"- CPU: {cpu_name()} ({os.cpu_count()} logical cores; {cpu_isa()})\n- date: {time.strftime('%Y-%m-%d %H:%M')}\n")
+            f"- CPU: {cpu_name()} ({os.cpu_count()} logical cores, {usable_cores()} usable; {cpu_isa()})\n- date: {time.strftime('%Y-%m-%d %H:%M')}\n")
 
 
 def time_ms(fn, rounds: int = 3, iters: int = 20, warmup: int = 3, round_budget_s: float = 3.0) -> tuple[float, float, float]:

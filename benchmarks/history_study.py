@@ -44,7 +44,7 @@ from pathlib import Path
 
 import torch
 
-from _common import RESULTS, header
+from _common import RESULTS, header, set_threads
 
 TASKS = ("reach", "disassemble")          # fixed before any run: both succeed well when clean (paper_table.md)
 BUDGET_TASK = "reach"
@@ -509,7 +509,7 @@ def main():
         args.seeds, args.tasks, args.budgets = args.seeds[:1], ["reach"], [2, 4]
         args.steps, args.demos, args.held_out, args.windows, args.max_steps, args.episodes = 4, 1, 1, 8, 60, 1
         args.work = args.work.parent / "history_study_quick"  # never resume a real run's checkpoints at 4 steps
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     name = "history_study_quick" if args.quick else "history_study"
     record = RESULTS / f"{name}_runs.json"
     runs = json.loads(record.read_text()) if record.exists() else {}

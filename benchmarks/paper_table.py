@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from _common import RESULTS, header
+from _common import RESULTS, header, set_threads
 from cdp.cli import _build_policy
 from cdp.data import DemoDataset, collect_demos
 from cdp.evaluate import evaluate
@@ -117,7 +117,7 @@ def main():
         args.steps, args.demos, args.max_steps, args.eval_episodes, args.evals, args.best = 4, 1, 60, 1, 1, 1
         args.tasks = ["reach"]
         args.work = args.work.parent / "paper_table_quick"  # never resume a real run's checkpoints at 4 steps
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     name = "paper_table_quick" if args.quick else args.name
     record = RESULTS / f"{name}_runs.json"
     runs = json.loads(record.read_text()) if record.exists() else {}

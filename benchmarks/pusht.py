@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from _common import RESULTS, header, save_bars
+from _common import RESULTS, header, save_bars, set_threads
 from cdp.cli import _build_policy
 from cdp.data import DemoDataset, collect_demos
 from cdp.envs import make_env, make_expert
@@ -149,5 +149,5 @@ def main():
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(2)
+    set_threads(2)
     main()

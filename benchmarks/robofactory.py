@@ -32,7 +32,7 @@ from pathlib import Path
 
 import torch
 
-from _common import RESULTS, header
+from _common import RESULTS, header, set_threads
 from cdp.envs import default_max_steps, eval_max_steps
 
 TASKS = ("lift-barrier", "place-food")
@@ -472,7 +472,7 @@ def main():
             [0], ["lift-barrier"], 2, 1, 1, 1, 1
         args.width, args.layers = 32, 1
         args.work = args.work.parent / "robofactory_quick"
-    torch.set_num_threads(2)
+    set_threads(2)
     name = "robofactory_quick" if args.quick else "robofactory"
     record = RESULTS / f"{name}_runs.json"
     # keyed anew: a record written before a key's format changed still finds its runs

@@ -7,9 +7,17 @@ import torch
 
 from cdp import CDPConfig
 
-# The cores this process may run on (taskset, a container's cpuset), not the machine's: more threads than
-# cores and small ops wait for threads that are not running.
-_CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1  # macOS: none
+# Under `pytest -n N` (pytest-xdist) each worker gets its own share of the cores, and the processes it starts
+# inherit it: two workers that each ran 2 threads on 2 cores would make every small op wait for a thread that is
+# not running (a benchmark slowed 100x that way). Benchmarks and the CLI size their threads from this share.
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")  # "gw0", "gw1", ...
+if _WORKER.startswith("gw") and hasattr(os, "sched_setaffinity"):  # macOS: none
+    _all, _n = sorted(os.sched_getaffinity(0)), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if 1 < _n <= len(_all):
+        os.sched_setaffinity(0, _all[int(_WORKER[2:]) % _n::_n])
+# The cores this process may run on (taskset, a container's cpuset, an xdist worker's share), not the machine's:
+# more threads than cores and small ops wait for threads that are not running.
+_CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 torch.set_num_threads(max(1, min(2, _CORES)))
 THREADS = torch.get_num_threads()
 
