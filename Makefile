@@ -25,9 +25,12 @@ install: $(BIN)/.installed vulkan
 quickstart: install
 	$(BIN)/cdp quickstart --out outputs/quickstart
 
-## The test suite (what CI runs): one pytest-xdist worker a core (up to 4), each pinned to its core (tests/conftest.py).
+## The test suite (what CI runs): one pytest-xdist worker a usable core (up to 4), each pinned to its core by
+## tests/conftest.py. nproc counts the cores this process may use; xdist's `auto` counts physical cores, which
+## is 1 on a 2-vCPU machine whose vCPUs are one core's hyperthreads.
+WORKERS ?= $(shell n=$$(nproc); [ $$n -gt 4 ] && n=4; echo $$n)
 test: install
-	CDP_TUTORIAL_SMALL=1 $(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist worksteal --durations=25 tests src/cdp --doctest-modules --nbmake tutorials
+	CDP_TUTORIAL_SMALL=1 $(BIN)/python -m pytest -q -n $(WORKERS) --dist worksteal --durations=25 tests src/cdp --doctest-modules --nbmake tutorials
 
 test-fast: install
 	$(BIN)/python -m pytest -q tests -m "not slow"
