@@ -115,21 +115,14 @@ def compiled(chain, x, template: bool):
     either MKL's packed GEMM (freezing alone) or Inductor's C++ template (preferred, as in float32 now)."""
     import copy
 
-    from cdp.modules.diffusion import _PREFER_CPP_GEMM, _hook_autotuning
+    from cdp.modules.diffusion import AUTOTUNE, cpp_gemm_template
 
-    options = {"freezing": True, "cpp_wrapper": True}
-    if template:
-        options.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN", autotune_num_choices_displayed=0)
-        _hook_autotuning()
+    options = {"freezing": True, "cpp_wrapper": True, **(AUTOTUNE if template else {})}
     fn = torch.compile(copy.deepcopy(chain), dynamic=False)
-    token = _PREFER_CPP_GEMM.set(template)
-    try:
-        with torch._inductor.config.patch(**options):
-            t0 = time.perf_counter()
-            fn(x)
-            seconds = time.perf_counter() - t0
-    finally:
-        _PREFER_CPP_GEMM.reset(token)
+    with cpp_gemm_template(template), torch._inductor.config.patch(**options):
+        t0 = time.perf_counter()
+        fn(x)
+        seconds = time.perf_counter() - t0
     return fn, seconds
 
 

@@ -62,12 +62,17 @@ print("modules:", sorted(m for m in sys.modules if m.split(".")[0] == "cdp" and 
 """
 
 
-def test_exported_policy_acts_as_the_actor_in_a_fresh_process_without_cdp(tmp_path):
+def test_exported_aot_packages_act_as_the_actor_in_a_fresh_process_without_cdp(tmp_path):
+    """The AOTInductor packages (what the runtime loads first) in a process where cdp cannot be imported. The
+    third AR step is the first with a full history, where a package fed the cache as a strided view (how
+    earlier exports returned it) read it wrongly and acted 1e-3 off."""
     policy = make_policy()
     policy.save(tmp_path / "policy.pt")
-    assert main(["export", "--checkpoint", str(tmp_path / "policy.pt"), "--out", str(tmp_path / "exported")]) == 0
+    assert main(["export", "--checkpoint", str(tmp_path / "policy.pt"), "--out", str(tmp_path / "exported"),
+                 "--aot"]) == 0
     meta = json.loads((tmp_path / "exported" / "export.json").read_text())
     assert meta["use_cache"] and meta["state_shapes"]["kv_cache"][-2] == 8 - 4  # the slots the next AR step reads
+    assert (tmp_path / "exported" / "ar_step.aoti.pt2").exists() and meta["aot_max_abs_diff"] <= 1e-5
     # Three AR steps, a reset inside a chunk's queue (step 14), then two more.
     obs = torch.randn(22, 1, 2, OBS, generator=torch.Generator().manual_seed(3)) * 2
     resets = [0, 14]

@@ -73,7 +73,9 @@ class _ARStep(nn.Module):
         if not self.use_cache:
             return queue, actions
         keep = kv_cache.shape[-2]
-        return queue, actions, kv[..., kv.shape[-2] - keep:, :].to(kv_cache.dtype)  # (B, layers, 2, H, keep, d)
+        # Contiguous: the cache comes back as the next AR step's input, and an AOTInductor package reads its
+        # inputs with the strides it was compiled for (a slice's strides gave actions 1e-3 off).
+        return queue, actions, kv[..., kv.shape[-2] - keep:, :].to(kv_cache.dtype).contiguous()  # (B, L, 2, H, keep, d)
 
 
 def _aot_difference(folder: Path, obs: list) -> float:
@@ -177,9 +179,17 @@ def _write(folder: Path, parent: Path, encode, ar_step, meta: dict, obs: list, a
         shutil.copyfile(runtime.__file__, work / "cdp_runtime.py")
         (work / "export.json").write_text(json.dumps(meta, indent=1))
         if aot:
+            from .modules.diffusion import AUTOTUNE, cpp_gemm_template
+
+            # As optimize_for_inference compiles float32 on a CPU: frozen weights, GEMMs on Inductor's C++
+            # template (AOTInductor's defaults keep MKL's unpacked GEMM, which reads every weight cold).
+            cpu = meta["device"].startswith("cpu")
+            configs = {"freezing": True, **(AUTOTUNE if cpu else {})}
             for name, program in (("encode", encode), ("ar_step", ar_step)):
                 started = time.perf_counter()
-                torch._inductor.aoti_compile_and_package(program, package_path=str(work / f"{name}.aoti.pt2"))
+                with cpp_gemm_template(cpu):
+                    torch._inductor.aoti_compile_and_package(program, package_path=str(work / f"{name}.aoti.pt2"),
+                                                             inductor_configs=configs)
                 log.info("export: compiled %s ahead of time in %.1f s", name, time.perf_counter() - started)
             meta["aot_max_abs_diff"] = _aot_difference(work, obs)
             if meta["aot_max_abs_diff"] > 1e-5:

@@ -36,7 +36,10 @@ def load_program(folder: pathlib.Path, name: str, aot: bool = True):
     the program."""
     package = folder / f"{name}.aoti.pt2"
     if aot and package.exists():
-        return torch._inductor.aoti_load_package(str(package))
+        compiled = torch._inductor.aoti_load_package(str(package))
+        # A package reads each input with the strides it was traced with, whatever the tensor's own: a view
+        # (a slice of the K/V cache, as earlier exports returned it) would be read wrongly.
+        return lambda *inputs: compiled(*(x.contiguous() for x in inputs))
     path = folder / f"{name}.pt2"
     if not path.exists():
         raise FileNotFoundError(f"ExportedPolicy: {path} is missing (an export folder holds encode.pt2, ar_step.pt2 "

@@ -190,6 +190,25 @@ def _hook_autotuning():
         _HOOKED = True
 
 
+# Inductor's options for autotuned CPU GEMMs (what the C++ template needs besides frozen weights).
+AUTOTUNE = dict(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN", autotune_num_choices_displayed=0,
+                max_autotune_report_choices_stats=False)
+
+
+@contextlib.contextmanager
+def cpp_gemm_template(on: bool = True):
+    """Compile, inside the block, a float32 CPU graph's GEMMs to Inductor's C++ template, untimed
+    (:func:`_prefer_cpp_gemm`); the graph must be compiled with ``freezing=True`` and :data:`AUTOTUNE`.
+    ``optimize_for_inference`` and ``export(aot=True)`` both compile their step this way."""
+    if on:
+        _hook_autotuning()
+    token = _PREFER_CPP_GEMM.set(on)
+    try:
+        yield
+    finally:
+        _PREFER_CPP_GEMM.reset(token)
+
+
 def _identity_guards(entries):
     """Dynamo guards a frozen denoising step keeps: everything but the module's bookkeeping.
 
@@ -336,8 +355,7 @@ class DiffusionSampler(TensorDictModuleBase):
         inductor = {"freezing": True, "cpp_wrapper": device == "cpu"}
         cpp_gemm = device == "cpu" and not low_precision  # float32: the template, untimed (_prefer_cpp_gemm)
         if device == "cpu" and not emulated:
-            inductor.update(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN",
-                            autotune_num_choices_displayed=0, max_autotune_report_choices_stats=False)
+            inductor.update(AUTOTUNE)
             _hook_autotuning()
         if device == "cpu":
             if threads == "auto":
@@ -354,12 +372,9 @@ class DiffusionSampler(TensorDictModuleBase):
             # Inductor reads its config while it compiles, which happens inside the first call of a shape;
             # ``torch.compile(options=...)`` does not reach that stage (freezing would silently stay off).
             # ``sample`` enters this once per call, not per denoising step: a patch costs 15-30 us.
-            token = _PREFER_CPP_GEMM.set(cpp_gemm)
-            try:
-                with torch._inductor.config.patch(**self._inductor), torch.autocast(device, dtype, enabled=autocast):
-                    yield
-            finally:
-                _PREFER_CPP_GEMM.reset(token)
+            with cpp_gemm_template(cpp_gemm), torch._inductor.config.patch(**self._inductor), \
+                    torch.autocast(device, dtype, enabled=autocast):
+                yield
 
         self._inductor = inductor  # read at the first call of each shape, when Inductor compiles
         self._compiled = (compiled, settings)  # not a submodule: the state dict stays as it was
