@@ -81,13 +81,17 @@ def metaworld_model(kind: str, quick: bool = False) -> dict:
     return paper_table.model_config(kind)
 
 
+def metaworld_data_path(task: str, seed: int, args, held_out: bool = False) -> Path:
+    return args.work / "data" / f"{task}-state-{'heldout' if held_out else 'demos'}-seed{seed}"
+
+
 def metaworld_data(task: str, seed: int, args, held_out: bool = False):
     """The seed's demonstrations (distinct layouts), or ``held_out``: a few episodes from another seed, for the
     diagnostic's windows."""
     from cdp.data import DemoDataset, collect_demos
 
     demos, first = (args.held_out, 10_000 + seed) if held_out else (args.demos, seed)
-    path = args.work / "data" / f"{task}-state-{'heldout' if held_out else 'demos'}-seed{seed}"
+    path = metaworld_data_path(task, seed, args, held_out)
     if not (path / "meta.json").exists() or DemoDataset.load(path).n_episodes < demos:
         collect_demos(f"metaworld/{task}", "state", episodes=demos, seed=first, max_steps=args.max_steps, out=path,
                       progress=False)
@@ -109,6 +113,12 @@ def robofactory_args(args):
     return ns
 
 
+def lift_barrier_held_out_path(seed: int, args) -> Path:
+    import robofactory
+
+    return args.work / "data" / f"lift-barrier-point_cloud{robofactory.TABLE_POINTS}-heldout-seed{seed}"
+
+
 def lift_barrier_held_out(seed: int, args):
     """A few Lift Barrier demonstrations (128-point clouds) that no seed trains on, for the diagnostic's windows:
     ``--held-out`` episodes from seed 10000 + seed (the training demonstrations start at the seed itself)."""
@@ -116,7 +126,7 @@ def lift_barrier_held_out(seed: int, args):
     from cdp.data import DemoDataset, collect_demos
 
     rf = robofactory_args(args)
-    path = args.work / "data" / f"lift-barrier-point_cloud{robofactory.TABLE_POINTS}-heldout-seed{seed}"
+    path = lift_barrier_held_out_path(seed, args)
     if not (path / "meta.json").exists() or DemoDataset.load(path).n_episodes < args.held_out:
         collect_demos("robofactory/lift-barrier", "point_cloud", episodes=args.held_out, seed=10_000 + seed,
                       max_steps=robofactory.demo_cap("lift-barrier", rf), out=path, progress=False,
@@ -277,9 +287,33 @@ def same_run(runs, study, suite, task, kind, seed, steps, args):
         "study": "budget", "source": f"the degraded study's run {run_key('degraded', suite, task, kind, seed, steps)}"}
 
 
+def demos_left(suite: str, task: str, seed: int, args, held_out: bool) -> int:
+    """Episodes a seed's runs still have to collect: its training demonstrations, and the held-out ones of the
+    diagnostic (``held_out``: a CDP run of the seed is left)."""
+    from cdp.data import DemoDataset
+
+    def left(path, want):
+        return max(0, want - (DemoDataset.load(path).n_episodes if (path / "meta.json").exists() else 0))
+
+    if suite == "robofactory":
+        import robofactory
+
+        rf = robofactory_args(args)
+        train = left(robofactory.dataset_path("lift-barrier", "point_cloud", robofactory.TABLE_POINTS, seed, rf),
+                     rf.demos)
+        return train + (left(lift_barrier_held_out_path(seed, args), args.held_out) if held_out else 0)
+    train = left(metaworld_data_path(task, seed, args), args.demos)
+    return train + (left(metaworld_data_path(task, seed, args, True), args.held_out) if held_out else 0)
+
+
 def estimate(todo, runs, args) -> float:
-    """Hours the runs left would take here, from the recorded runs' costs (DEFAULT_COST where none is recorded)."""
-    seconds = 0.0
+    """Hours the runs left would take here, from the recorded runs' costs (DEFAULT_COST where none is recorded),
+    with the demonstrations not on disk yet."""
+    seeds = {}
+    for _, suite, task, kind, seed, _ in todo:
+        seeds[(suite, task, seed)] = seeds.get((suite, task, seed), False) or kind == "cdp"
+    seconds = sum(demos_left(suite, task, seed, args, cdp) * DEFAULT_COST["demo"][suite]
+                  for (suite, task, seed), cdp in seeds.items())
     for study, suite, task, kind, seed, steps in todo:
         same = [r for r in runs.values() if (r["suite"], r["kind"]) == (suite, kind) and r["train_seconds"] > 0]
         per_step = (statistics.median(r["train_seconds"] / r["steps"] for r in same) if same
