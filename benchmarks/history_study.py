@@ -312,8 +312,8 @@ def estimate(todo, runs, args) -> float:
     seeds = {}
     for _, suite, task, kind, seed, _ in todo:
         seeds[(suite, task, seed)] = seeds.get((suite, task, seed), False) or kind == "cdp"
-    seconds = sum(demos_left(suite, task, seed, args, cdp) * DEFAULT_COST["demo"][suite]
-                  for (suite, task, seed), cdp in seeds.items())
+    seconds = 0.0 if getattr(args, "work", None) is None else sum(  # a report's namespace has no data folder
+        demos_left(suite, task, seed, args, cdp) * DEFAULT_COST["demo"][suite] for (suite, task, seed), cdp in seeds.items())
     for study, suite, task, kind, seed, steps in todo:
         same = [r for r in runs.values() if (r["suite"], r["kind"]) == (suite, kind) and r["train_seconds"] > 0]
         per_step = (statistics.median(r["train_seconds"] / r["steps"] for r in same) if same
