@@ -355,8 +355,7 @@ class DiffusionSampler(TensorDictModuleBase):
         inductor = {"freezing": True, "cpp_wrapper": device == "cpu"}
         cpp_gemm = device == "cpu" and not low_precision  # float32: the template, untimed (_prefer_cpp_gemm)
         if device == "cpu" and not emulated:
-            inductor.update(AUTOTUNE)
-            _hook_autotuning()
+            inductor.update(AUTOTUNE)  # settings() hooks the autotuner (cpp_gemm_template) where it is used
         if device == "cpu":
             if threads == "auto":
                 self._compiled = None  # time the eager step
