@@ -119,19 +119,22 @@ def official_step(DP, Scheduler, L: int):
     return run
 
 
-def our_step(pkg, L: int, optimized: bool, mkl: bool = False):
+def our_step(pkg, L: int, optimized: bool, mkl: bool = False, dtype=None):
     """Our steady AR step; ``mkl``: optimised with the kernels optimize_for_inference used in float32 before it
-    took Inductor's C++ template (MKL's packed GEMM, freezing alone), for a comparison in the same rounds."""
+    took Inductor's C++ template (MKL's packed GEMM, freezing alone), for a comparison in the same rounds;
+    ``dtype``: optimised in that dtype (``optimize_for_inference(torch.bfloat16)``; the module stays float32)."""
     cfg = pkg.CDPConfig(history=L, chunk=CHUNK, n_valid=TARGETS, n_redundant=0, cyclic_period=L + TARGETS,
                         num_inference_steps=STEPS, dropout=0.0, **SIZE)
     torch.manual_seed(0)
     sampler = pkg.modules.DiffusionSampler(action_dim=4, config=cfg).eval()
     if optimized:
-        optimize(sampler)
+        optimize(sampler, dtype)
         if mkl:
             sampler._inductor = {"freezing": True, "cpp_wrapper": True}  # read when the first call compiles
     run = pkg.modules.steady_ar_step(sampler, 1, True)
-    run.weight_bytes = sum(p.numel() * p.element_size() for p in sampler.parameters())
+    # what the graph reads: bfloat16 weights, frozen in, where the step runs in bfloat16
+    size = dtype.itemsize if optimized and dtype is not None else None
+    run.weight_bytes = sum(p.numel() * (size or p.element_size()) for p in sampler.parameters())
     return run
 
 
@@ -241,6 +244,9 @@ def main():
     p.add_argument("--histories", type=int, nargs="*", default=[8, 16, 32, 64, 128, 256])
     p.add_argument("--optimized-at", type=int, nargs="*", default=[32],
                    help="the histories at which ours is also timed after optimize_for_inference()")
+    p.add_argument("--bf16", action="store_true",
+                   help="also time ours optimised in bfloat16 where it is optimised (a CPU with native bfloat16: "
+                        "AVX-512 BF16 or AMX; elsewhere optimize_for_inference warns that float32 is faster)")
     p.add_argument("--rounds", type=int, default=6)
     p.add_argument("--name", default="official")
     args = p.parse_args()
@@ -273,9 +279,12 @@ def main():
             if L in args.optimized_at:
                 optimised = {"ours optimised": our_step(cdp, L, True),
                              "ours optimised, MKL": our_step(cdp, L, True, mkl=True)}
-                for d in (work, weights, floor):
+                if args.bf16:
+                    optimised["ours optimised, bf16"] = our_step(cdp, L, True, dtype=torch.bfloat16)
+                for d in (work, floor):
                     for name in optimised:
                         d[name] = d["ours eager"]
+                weights.update({name: fn.weight_bytes for name, fn in optimised.items()})
                 groups.append(interleaved({"official": official, **optimised}, args.rounds))
             # before and after: the faster of the two is the machine's rate
             cube, gbps = max(cube, cube_gflops()), max(gbps, read_gbps())
@@ -301,8 +310,10 @@ def main():
              "measured there too; MKL floor = the step's own GEMM shapes (rows x in -> out, counted as it runs) "
              "timed on MKL's prepacked float32 kernels with the weights cold "
              "(distinct weights cycled through 64 MB), summed; 'ours optimised' runs Inductor's C++ GEMM template, "
-             "'ours optimised, MKL' the kernels it ran before (MKL's packed GEMM), in the same rounds; goals (issue 37): optimised <= 0.3x official, "
-             "eager <= 0.8x at every L, optimised within 3x of the GEMM bound\n",
+             "'ours optimised, MKL' the kernels it ran before (MKL's packed GEMM), in the same rounds"
+             + ("; 'ours optimised, bf16' is `optimize_for_inference(torch.bfloat16)` (its weight bound at 2 bytes a "
+                "weight; its GEMM bound and MKL floor are float32's)" if args.bf16 else "")
+             + "; goals (issue 37): optimised <= 0.3x official, eager <= 0.8x at every L, optimised within 3x of the GEMM bound\n",
              "| threads | L | step | ms | / official | GFLOP | GEMM bound ms | / GEMM bound | weights MB | "
              "weight bound ms | / weight bound | MKL floor ms | / MKL floor |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -343,7 +354,7 @@ def plot(results, args) -> str:
             ax.plot(*zip(*pts), "o-" if len(pts) > 1 else "*", label=name, markersize=5 if len(pts) > 1 else 10)
         for goal, label in ((0.8, "eager goal 0.8x"), (0.3, "optimised goal 0.3x")):
             ax.axhline(goal, ls=":", c="k", lw=1)
-            ax.text(8, goal + 0.01, label, fontsize=7)
+            ax.text(0.02, goal + 0.01, label, fontsize=7, transform=ax.get_yaxis_transform())  # inside, any L
         ax.set_xscale("log", base=2)
         ax.set_ylim(0, 1.1)
         ax.set_xlabel("history L")

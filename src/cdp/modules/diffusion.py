@@ -281,7 +281,8 @@ class DiffusionSampler(TensorDictModuleBase):
         and the faster is compiled in (Inductor caches the timings on disk).
         At a few rows oneDNN's bfloat16 linear has a fixed cost of ~30 us a
         call, the template's AMX micro-kernel 4-15 us, so on an AMX CPU
-        bfloat16 steps ran 1.5x faster than float32's; on a CPU without
+        bfloat16 steps ran 1.5x faster than float32's, and 1.2-1.35x on an
+        AVX-512 BF16 EPYC (Zen 4, ``benchmarks/results/official_zen4.md``); on a CPU without
         (AVX2, or AVX-512 without BF16) bfloat16 ran slower whatever the
         kernel (``benchmarks/results/gemm_backends.md``), so there it warns and
         its GEMMs stay on oneDNN, untimed: autotuning took 4-8 minutes at the
