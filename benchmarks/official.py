@@ -313,7 +313,8 @@ def main():
              "'ours optimised, MKL' the kernels it ran before (MKL's packed GEMM), in the same rounds"
              + ("; 'ours optimised, bf16' is `optimize_for_inference(torch.bfloat16)` (its weight bound at 2 bytes a "
                 "weight; its GEMM bound and MKL floor are float32's)" if args.bf16 else "")
-             + "; goals (issue 37): optimised <= 0.3x official, eager <= 0.8x at every L, optimised within 3x of the GEMM bound\n",
+             + "; goals (issue 37): optimised <= 0.3x official, eager <= 0.8x at every L, optimised within 3x of "
+             "the GEMM bound\n",
              "| threads | L | step | ms | / official | GFLOP | GEMM bound ms | / GEMM bound | weights MB | "
              "weight bound ms | / weight bound | MKL floor ms | / MKL floor |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -174,13 +174,38 @@ def test_bfloat16_sampler_tracks_float32():
         torch.testing.assert_close(a.float(), b, atol=0.25, rtol=0, msg=f"AR step {k}")
 
 
-def test_optimize_for_inference_bfloat16_tracks_float32():
+def _float32_looks_slower(monkeypatch):
+    """Make ``dtype="auto"`` time the float32 step 50 ms slower than it is (so that it keeps bfloat16)."""
+    import time as _time
+
+    from cdp.modules import diffusion
+
+    real = diffusion.steady_ar_step
+
+    def steady_ar_step(s, *args, **kwargs):
+        run, slow = real(s, *args, **kwargs), s._autocast_dtype is None
+
+        def timed():
+            out = run()
+            if slow:
+                _time.sleep(0.05)
+            return out
+        return timed
+
+    monkeypatch.setattr(diffusion, "steady_ar_step", steady_ar_step)
+
+
+def test_optimize_for_inference_bfloat16_tracks_float32(monkeypatch, caplog):
     """The compiled bfloat16 step gives float32's actions to bfloat16's rounding.
 
     With ``optimize_for_inference(torch.bfloat16)`` (the one bfloat16 path) the module and all tensors in and
     out stay float32; only the compiled step computes in bfloat16. On a CPU with native bfloat16 its GEMMs are
-    autotuned at the call; without (CI's CPUs so far) they stay on oneDNN and it warns.
+    autotuned at the call, and the step is reached through ``dtype="auto"`` (both precisions compiled and
+    timed; the float32 step made to look slower here, so bfloat16 is kept): one bfloat16 compile, minutes
+    on CI's CPUs, covers both. Without native bfloat16 the GEMMs stay on oneDNN and it warns.
     """
+    import logging
+
     from cdp.modules.diffusion import _native_bf16
 
     cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, n_heads=4,
@@ -189,13 +214,19 @@ def test_optimize_for_inference_bfloat16_tracks_float32():
     sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
     ref, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)
     low = copy.deepcopy(sampler)
-    with warnings.catch_warnings(record=True) as caught:
+    native = _native_bf16()
+    if native:
+        _float32_looks_slower(monkeypatch)
+    with warnings.catch_warnings(record=True) as caught, caplog.at_level(logging.INFO, logger="cdp.modules.diffusion"):
         warnings.simplefilter("always")
-        low.optimize_for_inference(torch.bfloat16)
-    assert any("no native bfloat16" in str(w.message) for w in caught) == (not _native_bf16())
+        low.optimize_for_inference("auto" if native else torch.bfloat16, threads=None)
+    assert any("no native bfloat16" in str(w.message) for w in caught) == (not native)
+    if native:
+        assert "optimize_for_inference(dtype='auto'): bfloat16 chosen" in caplog.text, caplog.text
+    assert low.compute_dtype == torch.bfloat16
     dtype = torch.float32
     assert all(p.dtype == torch.float32 for p in low.parameters())
-    with pytest.raises(ValueError, match="dtype"):
+    with pytest.raises(ValueError, match="dtype must be float32, bfloat16, float16 or 'auto', got torch.int8"):
         copy.deepcopy(sampler).optimize_for_inference(torch.int8)
     got, _ = run_ar_steps(low, cfg, 2, use_cache=True, dtype=dtype)
     for k, (a, b) in enumerate(zip(got, ref)):
@@ -206,6 +237,32 @@ def test_optimize_for_inference_bfloat16_tracks_float32():
         # be ~1 off, and exact float32 (bfloat16 silently not applied) < 1e-5.
         err = (a.float() - b).abs().max().item()
         assert 1e-4 < err < 5e-2, f"AR step {k}: {err}"
+
+
+def test_optimize_for_inference_auto_is_float32_alone_without_native_bfloat16(monkeypatch, caplog):
+    """``dtype="auto"`` where the CPU has no native bfloat16: float32 alone is compiled, and exact. (Where it has,
+    both are compiled and timed: the bfloat16 test above.)"""
+    import logging
+
+    from cdp.modules import diffusion
+
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, n_heads=4,
+                    cyclic_period=16, num_inference_steps=3)
+    torch.manual_seed(0)
+    sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
+    ref, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)
+    monkeypatch.setattr(diffusion, "_native_bf16", lambda: False)
+    _float32_looks_slower(monkeypatch)  # even so: bfloat16 is not tried
+    with caplog.at_level(logging.INFO, logger="cdp.modules.diffusion"):
+        sampler.optimize_for_inference("auto", threads=None)
+    assert "float32, as this cpu has no native bfloat16" in caplog.text
+    assert "bfloat16 chosen" not in caplog.text
+    assert sampler.compute_dtype == torch.float32 and sampler._compiled is not None
+    got, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)
+    for k, (a, b) in enumerate(zip(got, ref)):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0, msg=f"AR step {k}")
+    with pytest.raises(ValueError, match="float16 or 'auto', got 'fast'"):
+        sampler.optimize_for_inference("fast")
 
 
 def test_threads_are_chosen_by_measurement_fewest_within_ten_percent():

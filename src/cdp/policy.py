@@ -146,7 +146,7 @@ class CausalDiffusionPolicy(TensorDictSequential):
     def sampler(self) -> DiffusionSampler:
         return self.module[1]
 
-    def optimize_for_inference(self, dtype: torch.dtype | None = None, batch_sizes=(),
+    def optimize_for_inference(self, dtype: torch.dtype | str | None = None, batch_sizes=(),
                                threads: int | str | None = "auto") -> "CausalDiffusionPolicy":
         """Compile the denoising step with the weights frozen in (see :meth:`DiffusionSampler.optimize_for_inference`).
 
@@ -164,7 +164,10 @@ class CausalDiffusionPolicy(TensorDictSequential):
         measured at this call (``threads=None`` keeps it, an int sets it);
         float32 linear layers 64 wide or more run on Inductor's C++ GEMM
         template, bfloat16 ones on whichever of it and oneDNN autotuning
-        finds faster.
+        finds faster. ``dtype="auto"`` compiles float32 and, where the CPU or
+        GPU has native bfloat16, bfloat16 too, and keeps bfloat16 only if
+        its AR step is at least 10 % faster (read the choice back as
+        ``policy.sampler.compute_dtype``).
         """
         self.eval()
         self.sampler.optimize_for_inference(dtype, batch_sizes=batch_sizes, n_tokens=self.n_tokens, threads=threads)

@@ -260,7 +260,7 @@ class DiffusionSampler(TensorDictModuleBase):
             return self._autocast_dtype
         return self.transformer.action_in.weight.dtype
 
-    def optimize_for_inference(self, dtype: torch.dtype | None = None, batch_sizes=(), n_tokens: int = 2,
+    def optimize_for_inference(self, dtype: torch.dtype | str | None = None, batch_sizes=(), n_tokens: int = 2,
                                threads: int | str | None = "auto") -> "DiffusionSampler":
         """Compile the denoising step for sampling, with the weights frozen in (Inductor ``freezing``).
 
@@ -296,6 +296,15 @@ class DiffusionSampler(TensorDictModuleBase):
         and 1.6x on 2 than with MKL on an AMD EPYC
         (``benchmarks/gemm_backends.py --in-graph`` measures both on yours),
         for ~60 % more compile time. Narrower layers keep MKL.
+        ``dtype="auto"`` picks the precision by measurement too: where the
+        device computes bfloat16 natively (AVX-512 BF16 or AMX; a CUDA GPU
+        with bfloat16) it compiles the step in float32 and in bfloat16 at
+        this call, times both (interleaved rounds, the first of
+        ``batch_sizes``, default 1) and keeps bfloat16 only if its AR step
+        is at least 10 % faster, since it changes the actions by up to ~3e-2
+        (normalised); elsewhere it is float32, compiled once. The choice is
+        logged and read back as :attr:`compute_dtype`. (Measured: bfloat16
+        1.5x float32's speed on an AMX Xeon, 1.2-1.35x on a Zen 4 EPYC.)
         ``threads="auto"`` (the default, on a CPU) times the eager AR step at
         1, 2, 4, ... up to ``torch.get_num_threads()`` threads, before
         compiling (compiled kernels keep the thread count they were built
@@ -327,10 +336,13 @@ class DiffusionSampler(TensorDictModuleBase):
         warns that it runs eager (the count is this sampler's own: the
         graphs each shape needs, against ``torch._dynamo.config.recompile_limit``).
         """
-        if dtype not in (None, torch.float32, torch.bfloat16, torch.float16):
-            raise ValueError(f"optimize_for_inference: dtype must be float32, bfloat16 or float16, got {dtype}")
+        if not (dtype in (None, torch.float32, torch.bfloat16, torch.float16) or dtype == "auto"):
+            raise ValueError("optimize_for_inference: dtype must be float32, bfloat16, float16 or 'auto', "
+                             f"got {dtype!r}")
         if not (threads in (None, "auto") or (isinstance(threads, int) and not isinstance(threads, bool) and threads >= 1)):
             raise ValueError(f"optimize_for_inference: threads must be 'auto', None or a count >= 1, got {threads!r}")
+        if dtype == "auto":
+            return self._optimize_either(batch_sizes, n_tokens, threads)
         self.eval()
         # Dynamo keeps its graphs, and counts them against the recompile limit, per code object: with the
         # class's own ``_denoise`` every optimised sampler in a process shared 8 graphs, and the third or so
@@ -382,6 +394,39 @@ class DiffusionSampler(TensorDictModuleBase):
         self._graphs = {}  # shape of a sample call -> the graphs it needs (Dynamo keeps them per code object)
         for batch in batch_sizes:  # the path CDPActor takes by default: cached when the cache is exact
             steady_ar_step(self, batch, use_cache=self.transformer.cache_exact, n_tokens=n_tokens)()
+        return self
+
+    _OPTIMISED = ("_compiled", "_inductor", "_autocast_dtype", "_graphs")  # what optimize_for_inference sets
+
+    def _optimize_either(self, batch_sizes, n_tokens: int, threads):
+        """``optimize_for_inference(dtype="auto")``: float32, or bfloat16 where it is native and >= 10 % faster."""
+        device = self.schedule.alphas_cumprod.device.type
+        native = _native_bf16() if device == "cpu" else device == "cuda" and torch.cuda.is_bf16_supported()
+        if not native:
+            log.info("optimize_for_inference(dtype='auto'): float32, as this %s has no native bfloat16", device)
+            return self.optimize_for_inference(None, batch_sizes, n_tokens, threads)
+        batch = batch_sizes[0] if batch_sizes else 1
+        optimised, runs = {}, {}
+        for dtype in (None, torch.bfloat16):
+            self.optimize_for_inference(dtype, batch_sizes or (batch,), n_tokens, threads)
+            threads = None if threads == "auto" else threads  # chosen by the first call, kept by the second
+            optimised[dtype] = {name: getattr(self, name) for name in self._OPTIMISED}
+            runs[dtype] = steady_ar_step(self, batch, use_cache=self.transformer.cache_exact, n_tokens=n_tokens)
+        times = {dtype: [] for dtype in optimised}
+        for _ in range(5):  # interleaved, so that a drifting machine slows both alike
+            for dtype, state in optimised.items():
+                for name, value in state.items():
+                    setattr(self, name, value)
+                runs[dtype]()  # a warm-up after the other dtype's step (caches)
+                start = time.perf_counter()
+                runs[dtype]()
+                times[dtype].append(time.perf_counter() - start)
+        ms = {dtype: sorted(t)[len(t) // 2] * 1e3 for dtype, t in times.items()}
+        chosen = torch.bfloat16 if ms[torch.bfloat16] <= ms[None] / 1.1 else None
+        for name, value in optimised[chosen].items():
+            setattr(self, name, value)
+        log.info("optimize_for_inference(dtype='auto'): %s chosen; AR step at batch %d: float32 %.1f ms, "
+                 "bfloat16 %.1f ms", "bfloat16" if chosen else "float32", batch, ms[None], ms[torch.bfloat16])
         return self
 
     def _note_shape(self, key, graphs: int):
