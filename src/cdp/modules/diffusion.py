@@ -413,13 +413,16 @@ class DiffusionSampler(TensorDictModuleBase):
             optimised[dtype] = {name: getattr(self, name) for name in self._OPTIMISED}
             runs[dtype] = steady_ar_step(self, batch, use_cache=self.transformer.cache_exact, n_tokens=n_tokens)
         times = {dtype: [] for dtype in optimised}
+        sync = torch.cuda.synchronize if device == "cuda" else lambda: None
         for _ in range(5):  # interleaved, so that a drifting machine slows both alike
             for dtype, state in optimised.items():
                 for name, value in state.items():
                     setattr(self, name, value)
                 runs[dtype]()  # a warm-up after the other dtype's step (caches)
+                sync()
                 start = time.perf_counter()
                 runs[dtype]()
+                sync()  # a GPU's step has only been launched when the call returns
                 times[dtype].append(time.perf_counter() - start)
         ms = {dtype: sorted(t)[len(t) // 2] * 1e3 for dtype, t in times.items()}
         chosen = torch.bfloat16 if ms[torch.bfloat16] <= ms[None] / 1.1 else None
