@@ -383,6 +383,9 @@ def _success(runs, study, suite, task, kind, steps, name=None, level=None) -> di
     return out
 
 
+SUITE_NAMES = {"metaworld": "MetaWorld", "robofactory": "Lift Barrier"}
+
+
 def _cell(xs: dict) -> str:
     if not xs:
         return "-"
@@ -396,11 +399,18 @@ def report(runs: dict, args, name: str) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    # The episodes per condition as recorded (MetaWorld's runs and Lift Barrier's were evaluated on different counts)
+    by_suite = {}
+    for r in runs.values():
+        by_suite.setdefault(SUITE_NAMES.get(r["suite"], r["suite"]), set()).add(r["clean"]["episodes"])
+    counts = sorted(set().union(*by_suite.values())) or [args.episodes]
+    episodes = (str(counts[0]) if len(counts) == 1 else
+                ", ".join(f"{'/'.join(map(str, sorted(v)))} ({suite})" for suite, v in sorted(by_suite.items())))
     lines = ["# Where the action history must matter: temporal degradations, history use, budget\n", header(),
              "- protocol: a seed varies the demonstrations, training and evaluation together and both methods of a "
              "seed share them; final EMA checkpoint; "
-             f"{args.episodes} evaluation episodes per condition (a success rate's binomial standard error is up to "
-             f"{100 * (0.25 / args.episodes) ** 0.5:.0f} points); success in %, mean ± std over seeds; "
+             f"{episodes} evaluation episodes per condition (a success rate's binomial standard error is up to "
+             f"{100 * (0.25 / min(counts)) ** 0.5:.0f} points); success in %, mean ± std over seeds; "
              "degradations at evaluation only, training clean",
              "- MetaWorld (state): paper_table.py's budget (10 demonstrations of distinct layouts, width 128, 4 "
              "layers, history 20, chunk 4, 8 + 4 targets, history noise 1/6; DP: history 0), 800 steps at batch 32; "
@@ -413,7 +423,8 @@ def report(runs: dict, args, name: str) -> str:
     if groups:
         lines += ["## Success under temporal degradations\n",
                   "CDP / DP success in %, and CDP minus DP in points paired by seed (± its standard error; "
-                  "**bold** where it survives Student's t at 95 %).\n",
+                  "**bold** where it survives Student's t at 95 %; seeds: CDP / DP where a seed has one method "
+                  "only so far, each column its own seeds' mean ± std).\n",
                   "| task | degradation | level | seeds | CDP | DP | CDP - DP | verdict |",
                   "|---|---|---|---|---|---|---|---|"]
         for suite, task, steps in groups:
@@ -427,7 +438,8 @@ def report(runs: dict, args, name: str) -> str:
                 verdict = "-" if p is None else f"{p[4]} (CDP ahead in {p[3]} of {p[2]})"
                 if p is not None and p[4] == "CDP ahead" and level is not None:
                     survived.append(f"{task} {deg} {level}")
-                lines.append(f"| {task} | {deg} | {level or '-'} | {len(set(c) & set(d))} | {_cell(c)} | {_cell(d)} | "
+                seeds = len(set(c) & set(d)) if set(c) == set(d) else f"{len(c)} / {len(d)}"  # a seed half run
+                lines.append(f"| {task} | {deg} | {level or '-'} | {seeds} | {_cell(c)} | {_cell(d)} | "
                              f"{diff} | {verdict} |")
         lines.append("")
         lines.append("Goal (CDP's lead survives at 95 % under at least one degradation on some task): "

@@ -328,6 +328,13 @@ def test_history_study_report_pairs_seeds_and_names_the_surviving_degradation(tm
         in text
     assert "reach seed 0: 10 / 10" in text
     assert "6 planned runs not made yet" in text  # disassemble's, at the recorded costs
+    assert "; 20 evaluation episodes per condition (a success rate's binomial standard error is up to 11 points)" \
+        in text
+    # A seed with CDP's run recorded and DP's still to come: each column its own seeds, the pairs the common ones.
+    half = dict(runs)
+    half[hs.run_key("degraded", "metaworld", "reach", "cdp", 3, 800)] = {
+        **runs[hs.run_key("degraded", "metaworld", "reach", "cdp", 0, 800)], "seed": 3}
+    assert "| reach | clean | - | 4 / 3 | 82 ± 10 | 83 ± 6 | -3.3 ± 8.8 |" in hs.report(half, args, "half")
     assert (tmp_path / "study.png").stat().st_size > 1000
     # The runs left cost the recorded seconds a step and an episode: 3 seeds x (CDP 100 s + DP 50 s) + 6 x 13 x 20
     # episodes x 0.5 s.
