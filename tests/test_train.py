@@ -40,6 +40,26 @@ def test_collect_train_checkpoint_eval_through_the_cli(reach_data, tmp_path, cap
     assert CausalDiffusionPolicy.load(tmp_path / "dp" / "checkpoint.pt").config.history == 0
 
 
+def test_eval_optimize_runs_the_same_policy_and_records_it(reach_data, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert cli(["train", "--data", str(reach_data), "--out", str(run), "--steps", "3", "--eval-episodes", "0",
+                "--quiet", "--set", *TINY]) == 0
+    reports = {}
+    for name, extra in (("eager", []), ("compiled", ["--optimize", "float32"])):
+        assert cli(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--episodes", "2", "--max-steps", "15",
+                    "--quiet", "--device", "cpu", "--json", str(tmp_path / f"{name}.json"), *extra]) == 0
+        reports[name] = json.loads((tmp_path / f"{name}.json").read_text())
+    assert reports["eager"]["ran"]["optimize"] is None and reports["compiled"]["ran"]["optimize"] == "float32"
+    assert all(r["ran"]["device"] == "cpu" and r["ran"]["compute_dtype"] == "float32" for r in reports.values())
+    assert "float32 compiled" in capsys.readouterr().out
+    # Same seed, same weights: the compiled step differs only in rounding, so the episodes match.
+    eager, compiled = reports["eager"]["results"][0], reports["compiled"]["results"][0]
+    assert compiled["mean_length"] == eager["mean_length"]
+    assert abs(compiled["mean_return"] - eager["mean_return"]) <= 1e-3 * max(1.0, abs(eager["mean_return"]))
+    with pytest.raises(SystemExit):   # argparse refuses a dtype it does not offer
+        cli(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--optimize", "float16"])
+
+
 def _trainer(data, out, steps, seed=0):
     ds = DemoDataset.load(data)
     cfg = CDPConfig(history=8, n_valid=4, n_redundant=0, chunk=4, d_model=32, n_layers=1, cyclic_period=16, dropout=0.1)

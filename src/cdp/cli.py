@@ -530,6 +530,8 @@ def _env_action_dim(env_name: str, obs: str = "state", env_kwargs: dict | None =
 
 
 def cmd_eval(args):
+    import torch
+
     from .evaluate import evaluate, write_mp4
     from .policy import CausalDiffusionPolicy, read_checkpoint
 
@@ -549,7 +551,8 @@ def cmd_eval(args):
     if run.get("eval_max_steps") is not None and not (isinstance(run["eval_max_steps"], int)
                                                        and run["eval_max_steps"] >= 1):
         raise CLIError(f"{args.checkpoint}: its run records eval_max_steps {run['eval_max_steps']!r}")
-    policy = CausalDiffusionPolicy.load(args.checkpoint)
+    _check_device(args.device)
+    policy = CausalDiffusionPolicy.load(args.checkpoint, map_location=args.device or "cpu")
     env_name = args.env or run.get("env")
     obs = args.obs or run.get("obs", "state")
     if env_name is None:
@@ -589,6 +592,13 @@ def cmd_eval(args):
 
     logger = make_logger(args.logger, videos_dir or Path(args.checkpoint).parent, name="eval") \
         if args.logger != "none" else None
+    if args.optimize:
+        # Compiled for the batch the collector steps (one row an env), so no episode waits on a compile.
+        dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16, "auto": "auto"}[args.optimize]
+        policy.optimize_for_inference(dtype, batch_sizes=(args.num_envs,))
+    # What the episodes really ran: the device, the step's dtype, compiled or eager, the threads.
+    ran = {"device": str(policy.device), "compute_dtype": str(policy.sampler.compute_dtype).removeprefix("torch."),
+           "optimize": args.optimize, "threads": torch.get_num_threads()}
     results = []
     for noise in args.noise:
         r = evaluate(policy, env_name, obs, episodes=args.episodes, max_steps=args.max_steps or run.get("eval_max_steps", 200),
@@ -605,13 +615,15 @@ def cmd_eval(args):
                 logger.log_scalar(f"eval/noise{noise:g}/{key}", float(r[key]), step=0)
         results.append(r)
     shown = " ".join(f"{k}={v}" for k, v in degrade.items()) or "none"
+    print(f"policy on {ran['device']}, {ran['compute_dtype']} {'compiled' if args.optimize else 'eager'}, "
+          f"{ran['threads']} thread(s)")
     print("| env | obs | noise | degradation | episodes | success | return | length |\n|---|---|---|---|---|---|---|---|")
     for r in results:
         print(f"| {r['env']} | {r['obs']} | {r['noise']} | {shown} | {r['episodes']} | {r['success_rate']:.0%} | "
               f"{r['mean_return']:.1f} | {r['mean_length']:.1f} |")
     from .folders import write_json_atomic
 
-    write_json_atomic(out, {"checkpoint": str(args.checkpoint), "results": results})
+    write_json_atomic(out, {"checkpoint": str(args.checkpoint), "ran": ran, "results": results})
     print(f"wrote {out}")
     return results
 
@@ -720,15 +732,21 @@ def _parser():
     t.add_argument("--quiet", action="store_true")
 
     e = sub.add_parser("eval", help="evaluate a checkpoint")
-    e.add_argument("--checkpoint", required=True, type=Path)
-    e.add_argument("--env")
-    e.add_argument("--obs", choices=_OBS_CHOICES)
-    e.add_argument("--episodes", type=int, default=20)
-    e.add_argument("--max-steps", type=int)
-    e.add_argument("--seed", type=int, default=100_000)
-    e.add_argument("--num-envs", type=int, default=1)
-    e.add_argument("--noise", type=float, nargs="*", default=[0.0])
-    e.add_argument("--json")
+    e.add_argument("--checkpoint", required=True, type=Path, help="a run's checkpoint.pt")
+    e.add_argument("--env", help="the env to evaluate on (default: the one the run trained for)")
+    e.add_argument("--obs", choices=_OBS_CHOICES, help="the observation type (default: the run's)")
+    e.add_argument("--episodes", type=int, default=20, help="episodes per noise level (default 20)")
+    e.add_argument("--max-steps", type=int, help="episode cap (default: the run's eval_max_steps, else 200)")
+    e.add_argument("--seed", type=int, default=100_000,
+                   help="seeds the envs, the degradations and the sampling noise: one seed is one evaluation")
+    e.add_argument("--num-envs", type=int, default=1, help="envs stepped in lockstep, each in its own process")
+    e.add_argument("--noise", type=float, nargs="*", default=[0.0], metavar="STD",
+                   help="Gaussian observation noise levels, one evaluation each (default 0)")
+    e.add_argument("--json", help="the results file (default: CHECKPOINT.eval.json beside the checkpoint)")
+    e.add_argument("--device", help="where the policy runs (cpu, cuda, cuda:1); the envs stay on the CPU")
+    e.add_argument("--optimize", choices=("float32", "bfloat16", "auto"),
+                   help="compile the denoising step first (optimize_for_inference): a minute or two at the start, "
+                        "faster steps after; auto keeps bfloat16 only where it is native and 10 %% faster")
     e.add_argument("--degrade", nargs="+", metavar="NAME=VALUE",
                    help="temporal degradations at evaluation: frozen=P[,K] dropped=P latency=D blackout=K[,zeros|last]")
     e.add_argument("--video", type=int, default=0, metavar="N",
@@ -736,7 +754,7 @@ def _parser():
     e.add_argument("--video-dir", help="where the MP4s go (default: CHECKPOINT.videos/ beside the checkpoint)")
     e.add_argument("--logger", default="none", choices=("csv", "tensorboard", "wandb", "none"),
                    help="also log the results and videos through a TorchRL logger")
-    e.add_argument("--quiet", action="store_true")
+    e.add_argument("--quiet", action="store_true", help="no progress bars")
 
     i = sub.add_parser("import", help="external demonstrations (Minari, LeRobot, zarr, HDF5) to a dataset folder")
     source = i.add_mutually_exclusive_group(required=True)
