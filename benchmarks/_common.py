@@ -10,6 +10,8 @@ from pathlib import Path
 
 import torch
 
+from cdp.modules.diffusion import usable_cores
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -32,11 +34,6 @@ def cpu_isa() -> str:
     have = [name for flag, name in (("amx_tile", "AMX"), ("avx512f", "AVX-512"), ("avx512_bf16", "AVX-512 BF16"),
                                     ("avx2", "AVX2")) if flag in flags]
     return " / ".join(have) or "no AVX2"
-
-
-def usable_cores() -> int:
-    """The cores this process may run on (taskset, a container's cpuset, a test worker's share)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def set_threads(n: int) -> int:

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from cdp import CDPConfig
+from cdp.modules.diffusion import usable_cores
 
 # Under `pytest -n N` (pytest-xdist) each worker gets its own share of the cores, and the processes it starts
 # inherit it: two workers that each ran 2 threads on 2 cores would make every small op wait for a thread that is
@@ -17,7 +18,7 @@ if _WORKER.startswith("gw") and hasattr(os, "sched_setaffinity"):  # macOS: none
         os.sched_setaffinity(0, _all[int(_WORKER[2:]) % _n::_n])
 # The cores this process may run on (taskset, a container's cpuset, an xdist worker's share), not the machine's:
 # more threads than cores and small ops wait for threads that are not running.
-_CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+_CORES = usable_cores()
 torch.set_num_threads(max(1, min(2, _CORES)))
 THREADS = torch.get_num_threads()
 

@@ -280,6 +280,13 @@ def test_threads_are_chosen_by_measurement_fewest_within_ten_percent():
         assert choose_threads(step_taking({1: 20, 2: 8}), most=2) == 2, "a second thread 2.5x faster: two"
         assert choose_threads(step_taking({1: 20, 2: 8, 3: 30}), most=3) == 2  # candidates 1, 2, 3
         assert torch.get_num_threads() == before, "choose_threads leaves the count as it found it"
+        # The default ceiling is the usable cores, not the count a first call set: a second call can choose more.
+        import cdp.modules.diffusion as diffusion
+        torch.set_num_threads(1)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(diffusion, "usable_cores", lambda: 4)
+            assert choose_threads(step_taking({1: 30, 2: 20, 4: 8})) == 4
+        torch.set_num_threads(before)
         cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, cyclic_period=16,
                         num_inference_steps=2)
         sampler = DiffusionSampler(action_dim=3, config=cfg).eval()

@@ -16,6 +16,7 @@ import contextvars
 import functools
 import logging
 import math
+import os
 import time
 import types
 import warnings
@@ -584,11 +585,17 @@ class DiffusionSampler(TensorDictModuleBase):
         return tensordict
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (taskset, a container's cpuset, a test worker's share), not the machine's."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def choose_threads(run, tolerance: float = 0.1, rounds: int = 3, most: int | None = None) -> int:
     """The fewest torch threads within ``tolerance`` of the fastest for ``run`` (a callable: one AR step).
 
-    Times ``run`` at 1, 2, 4, ... up to ``most`` (default: ``torch.get_num_threads()``)
-    threads, in interleaved rounds (the best of two calls a round, median over
+    Times ``run`` at 1, 2, 4, ... up to ``most`` (default: the cores this process
+    may run on, :func:`usable_cores`, so that a second call can choose more
+    threads than the first one set) threads, in interleaved rounds (the best of two calls a round, median over
     rounds), logs the timings and leaves torch's thread count as it found it.
     Fewer threads win ties because a small GEMM split over threads waits for
     the slowest of them: with another process on one core, two threads made
@@ -599,7 +606,7 @@ def choose_threads(run, tolerance: float = 0.1, rounds: int = 3, most: int | Non
         >>> choose_threads(lambda: torch.randn(64, 64) @ torch.randn(64, 64), most=1)
         1
     """
-    most = torch.get_num_threads() if most is None else most
+    most = usable_cores() if most is None else most
     candidates = sorted({min(2 ** i, most) for i in range(most.bit_length() + 1)})
     before = torch.get_num_threads()
     times = {n: [] for n in candidates}
