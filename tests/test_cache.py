@@ -239,6 +239,22 @@ def test_optimize_for_inference_bfloat16_tracks_float32(monkeypatch, caplog):
         assert 1e-4 < err < 5e-2, f"AR step {k}: {err}"
 
 
+def test_float16_follows_the_cpus_float16_not_its_bfloat16(monkeypatch):
+    """A CPU with native bfloat16 but not float16 (Zen 4: AVX-512 BF16, no AVX-512 FP16) is warned off float16,
+    and one with native float16 is not. (No batch sizes: nothing compiles at the call.)"""
+    from cdp.modules import diffusion
+
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, cyclic_period=16,
+                    num_inference_steps=2)
+    monkeypatch.setattr(diffusion, "_native_bf16", lambda: True)
+    for fp16, warned in ((False, True), (True, False)):
+        monkeypatch.setattr(diffusion, "_native_fp16", lambda: fp16)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            DiffusionSampler(action_dim=3, config=cfg).optimize_for_inference(torch.float16, threads=None)
+        assert any("no native float16" in str(w.message) for w in caught) == warned, [str(w.message) for w in caught]
+
+
 def test_optimize_for_inference_auto_is_float32_alone_without_native_bfloat16(monkeypatch, caplog):
     """``dtype="auto"`` where the CPU has no native bfloat16: float32 alone is compiled, and exact. (Where it has,
     both are compiled and timed: the bfloat16 test above.)"""

@@ -145,6 +145,20 @@ def _native_bf16() -> bool:
         return bool(check()) if check is not None else True
 
 
+@functools.lru_cache(maxsize=None)
+def _native_fp16() -> bool:
+    """Whether the CPU computes float16 natively: AMX-FP16 or AVX-512 FP16 (Sapphire Rapids and later); AVX-512
+    BF16 alone (Zen 4, Cooper Lake) converts float16 but multiplies it in float32."""
+    check = getattr(torch.cpu, "_is_amx_fp16_supported", None)
+    if check is not None and check():
+        return True
+    try:
+        with open("/proc/cpuinfo") as f:
+            return " avx512_fp16" in f.read(1 << 16)
+    except OSError:
+        return True  # unknown: do not warn
+
+
 # Set while an optimised float32 step compiles on a CPU: its GEMMs then take Inductor's C++ template.
 _PREFER_CPP_GEMM = contextvars.ContextVar("cdp_prefer_cpp_gemm", default=False)
 _HOOKED = False
@@ -357,13 +371,20 @@ class DiffusionSampler(TensorDictModuleBase):
         autocast = dtype in (torch.bfloat16, torch.float16)
         # Without native bfloat16 the step is slower than float32's whatever the kernel: autotuning there (every
         # GEMM's choices compiled and timed, minutes at the call) buys nothing, so its GEMMs stay on oneDNN.
-        low_precision = autocast or any(p.dtype in (torch.bfloat16, torch.float16) for p in self.parameters())
-        emulated = device == "cpu" and low_precision and not _native_bf16()
+        weights = self.transformer.action_in.weight.dtype
+        low = dtype if autocast else weights if weights in (torch.bfloat16, torch.float16) else None
+        low_precision = low is not None
+        emulated = device == "cpu" and low_precision and not (_native_bf16() if low == torch.bfloat16
+                                                              else _native_fp16())
         if emulated and dtype == torch.bfloat16:
             warnings.warn("optimize_for_inference(torch.bfloat16): this CPU has no native bfloat16 (no AVX-512 BF16, "
                           "AMX or AVX-NE-CONVERT), where bfloat16 GEMMs ran 1.5-10x slower than float32's "
                           "(benchmarks/results/gemm_backends.md), so they are not autotuned: float32 (dtype=None) "
                           "is faster here", stacklevel=2)
+        elif emulated and dtype == torch.float16:
+            warnings.warn("optimize_for_inference(torch.float16): this CPU has no native float16 (no AMX-FP16 or "
+                          "AVX-512 FP16), so its GEMMs are not autotuned: float32 (dtype=None) is faster here",
+                          stacklevel=2)
         # On a CPU, Inductor's C++ wrapper calls the step's ~200 kernels from C++ instead of Python:
         # 10-16 % off a cached AR step at the official size, for ~40 % more compile time (one_graph.md).
         inductor = {"freezing": True, "cpp_wrapper": device == "cpu"}
