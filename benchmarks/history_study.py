@@ -163,18 +163,20 @@ def _evaluate(policy, suite, task, seed, args, degrade=None) -> dict:
 
 
 def _finished(run_dir: Path, steps: int):
-    """The EMA policy of a run in ``run_dir`` that trained all ``steps``, or None."""
+    """(the EMA policy, its training seconds or None where the checkpoint predates them) of a run in ``run_dir``
+    that trained all ``steps``, or None."""
     from cdp import CausalDiffusionPolicy
     from cdp.policy import read_checkpoint
 
     ckpt = run_dir / "checkpoint.pt"
-    if ckpt.exists() and read_checkpoint(ckpt).get("step") == steps:
-        return CausalDiffusionPolicy.load(ckpt)
+    if ckpt.exists() and (state := read_checkpoint(ckpt)).get("step") == steps:
+        return CausalDiffusionPolicy.load(ckpt), state.get("train_seconds")
     return None
 
 
 def _train(suite, task, kind, seed, steps, args):
-    """(policy, training seconds or None where a finished checkpoint was loaded, dataset, where it came from)."""
+    """(policy, training seconds (None where a finished checkpoint does not say them), dataset, where it came
+    from)."""
     from cdp.cli import _build_policy
     from cdp.train import Trainer, TrainConfig
 
@@ -185,7 +187,7 @@ def _train(suite, task, kind, seed, steps, args):
         ds = robofactory.dataset("lift-barrier", "point_cloud", robofactory.TABLE_POINTS, seed, rf)
         table = _finished(_table_run_dir(rf, kind, seed), rf.steps)
         if table is not None:
-            return table, None, ds, f"Table 1's checkpoint ({_table_run_dir(rf, kind, seed)})"
+            return *table, ds, f"Table 1's checkpoint ({_table_run_dir(rf, kind, seed)})"
         model = robofactory.model_config(kind, rf)
         tcfg = dict(steps=rf.steps, batch_size=rf.batch_size, lr=rf.lr)
         source = "trained again with Table 1's recorded settings"
@@ -197,15 +199,14 @@ def _train(suite, task, kind, seed, steps, args):
     run_dir = args.work / "runs" / f"{task}-{kind}-seed{seed}-steps{tcfg['steps']}"
     done = _finished(run_dir, tcfg["steps"])  # trained before an interruption cut its evaluations short
     if done is not None:
-        return done, None, ds, source
+        return *done, ds, source
     policy = _build_policy(ds, model, kind, seed=seed)
     config = TrainConfig(**tcfg, warmup_steps=min(200, tcfg["steps"] // 10), ema_max=0.999, seed=seed,
                          checkpoint_every=tcfg["steps"], log_every=100)
     trainer = Trainer(policy, ds, config, run_dir, progress=False, overwrite=True)  # an unfinished run starts again
-    t0 = time.time()
     trainer.fit()
     trainer.save()
-    return trainer.ema.model, time.time() - t0, ds, source
+    return trainer.ema.model, trainer.train_seconds, ds, source
 
 
 def _diagnose(policy, suite, task, seed, args) -> dict:
@@ -232,7 +233,8 @@ def run_one(study, suite, task, kind, seed, steps, args) -> dict:
     policy, train_s, ds, source = _train(suite, task, kind, seed, steps, args)
     if not out:
         out = {"study": study, "suite": suite, "task": task, "kind": kind, "seed": seed, "steps": steps,
-               "source": source, "train_seconds": round(train_s or 0), "demos": ds.n_episodes, "frames": len(ds),
+               "source": source, "train_seconds": None if train_s is None else round(train_s),
+               "demos": ds.n_episodes, "frames": len(ds),
                "distinct_start_states": ds.meta.get("distinct_start_states"), "episodes": args.episodes,
                # evaluate() seeds the policy's sampling noise since 2026-12-18; runs without this field drew it
                # from torch's global RNG (the same episodes, other noise)
@@ -315,7 +317,7 @@ def estimate(todo, runs, args) -> float:
     seconds = 0.0 if getattr(args, "work", None) is None else sum(  # a report's namespace has no data folder
         demos_left(suite, task, seed, args, cdp) * DEFAULT_COST["demo"][suite] for (suite, task, seed), cdp in seeds.items())
     for study, suite, task, kind, seed, steps in todo:
-        same = [r for r in runs.values() if (r["suite"], r["kind"]) == (suite, kind) and r["train_seconds"] > 0]
+        same = [r for r in runs.values() if (r["suite"], r["kind"]) == (suite, kind) and (r["train_seconds"] or 0) > 0]
         per_step = (statistics.median(r["train_seconds"] / r["steps"] for r in same) if same
                     else DEFAULT_COST["train_step"][(suite, kind)])
         evals = [e for r in runs.values() if r["suite"] == suite for e in _evals(r)]

@@ -288,6 +288,9 @@ def test_history_study_quick_mode_runs_resumes_and_reports(tmp_path):
     assert all(successes(again_runs[k]) == successes(runs[k]) for k in runs)
     assert again_runs[key]["diagnostic"] == runs[key]["diagnostic"]
     assert {k: p.stat().st_mtime_ns for k, p in ckpts.items()} == mtimes
+    from cdp.policy import read_checkpoint  # a loaded checkpoint's training time is its own, not "none"
+    assert again_runs["degraded/metaworld/reach/dp/seed0/steps4"]["train_seconds"] == round(
+        read_checkpoint(ckpts["dp"])["train_seconds"])
     budget = subprocess.run([sys.executable, "history_study.py", "budget", "--quick", "--work",
                              str(tmp_path / "history_study")], cwd=BENCH, capture_output=True, text=True, timeout=900)
     assert budget.returncode == 0, budget.stderr[-3000:]

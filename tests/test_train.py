@@ -78,7 +78,10 @@ def test_resume_gives_the_losses_of_an_uninterrupted_run(reach_data, tmp_path):
     assert (tmp_path / "cut" / "checkpoint.pt").exists()
     resumed = _trainer(reach_data, tmp_path / "cut", steps=10).resume()
     assert resumed.step == 4
+    # The checkpoint keeps what the steps so far cost, and the resumed run adds its own to it.
+    assert resumed.train_seconds == first.train_seconds > 0
     resumed.fit()
+    assert resumed.train_seconds > first.train_seconds
     torch.testing.assert_close(torch.tensor(resumed.history), torch.tensor(full.history[4:]), atol=1e-6, rtol=0)
     for a, b in zip(resumed.ema.model.parameters(), full.ema.model.parameters()):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=0)

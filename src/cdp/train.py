@@ -268,6 +268,7 @@ class Trainer:
 
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, schedule)
         self.step = 0
+        self.train_seconds = 0.0  # wall time in training steps, summed over resumes (what the run cost)
         self.ema = None
         self.loss_module = _Loss(self.policy)
         if self.world > 1:
@@ -330,6 +331,7 @@ class Trainer:
             "scheduler": self.scheduler.state_dict(),
             "rng": rng,
             "step": self.step,
+            "train_seconds": self.train_seconds,
             "train_config": self.config.to_dict(),
             "run": self.run_info,
         }
@@ -361,6 +363,7 @@ class Trainer:
         self.noise_gen.set_state(ckpt["rng"]["noise"].to(self.noise_gen.device) if self.device.type == "cuda"
                                  else ckpt["rng"]["noise"].cpu())
         self.step = ckpt["step"]
+        self.train_seconds = float(ckpt.get("train_seconds", 0.0))  # checkpoints before it: from this resume on
         self._resumed = True
         if self.rank == 0:
             _trim_csv_logs(self.out, self.step)
@@ -425,7 +428,9 @@ class Trainer:
         bar = tqdm(total=end, initial=self.step, desc="train", unit="step", disable=not self.progress)
         t0, window = time.time(), []
         while self.step < end:
+            started = time.time()
             loss = self.train_step()
+            self.train_seconds += time.time() - started
             self.history.append(loss)
             window.append(loss)
             bar.update(1)
