@@ -52,6 +52,14 @@ def per_call_us(fn, rounds, calls=200):
     return statistics.median(times)
 
 
+# The one-call-at-a-time table is not what the step sees: said in the table, so nobody picks a backend from it.
+NOT_IN_GRAPH = ("- read with care: each backend is timed one call at a time on one layer, so its weight stays in "
+                "cache and a compiled call's own overhead is added; inside the compiled AR step the C++ template "
+                "streams cold weights faster than MKL (see [gemm_in_graph.md](gemm_in_graph.md), "
+                "`gemm_backends.py --in-graph`), which is why the float32 step uses it although it looks slowest "
+                "here\n")
+
+
 def backends(x, w, b, compile_template: bool):
     """name -> a zero-argument callable computing x @ w.T + b, or the reason it cannot run here."""
     rows = x.shape[0]
@@ -241,6 +249,7 @@ def main():
              f"- shapes: rows x in -> out of the official size's linear layers at batch 1 (8 targets; 16 rows in the "
              f"first denoising step); median of {rounds} rounds of 200 calls, in us; GFLOP/s = 2 rows in out / time; "
              "'busy core': another process spins on one core meanwhile; CPU ISA: " + cpu_isa() + "\n",
+             NOT_IN_GRAPH,
              "| dtype | rows x in -> out | threads | machine | backend | us per call | GFLOP/s | note |",
              "|---|---|---|---|---|---|---|---|"]
     for dtype, (m, k, n), threads, load, name, us, note in rows:
