@@ -60,6 +60,17 @@ def test_eval_optimize_runs_the_same_policy_and_records_it(reach_data, tmp_path,
         cli(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--optimize", "float16"])
 
 
+def test_every_cli_argument_says_what_it_is_for():
+    import argparse
+
+    from cdp.cli import _parser
+
+    commands = next(a for a in _parser()._actions if isinstance(a, argparse._SubParsersAction)).choices
+    silent = [f"cdp {name} {'/'.join(a.option_strings)}" for name, sub in commands.items() for a in sub._actions
+              if not isinstance(a, argparse._HelpAction) and not a.help]
+    assert not silent, f"arguments without help: {silent}"
+
+
 def _trainer(data, out, steps, seed=0):
     ds = DemoDataset.load(data)
     cfg = CDPConfig(history=8, n_valid=4, n_redundant=0, chunk=4, d_model=32, n_layers=1, cyclic_period=16, dropout=0.1)
