@@ -46,8 +46,10 @@ def test_eval_optimize_runs_the_same_policy_and_records_it(reach_data, tmp_path,
                 "--quiet", "--set", *TINY]) == 0
     reports = {}
     for name, extra in (("eager", []), ("compiled", ["--optimize", "float32"])):
+        # Two envs: a ParallelEnv pickles its env makers for the workers, which must not carry the compiled policy.
         assert cli(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--episodes", "2", "--max-steps", "15",
-                    "--quiet", "--device", "cpu", "--json", str(tmp_path / f"{name}.json"), *extra]) == 0
+                    "--num-envs", "2", "--quiet", "--device", "cpu", "--json", str(tmp_path / f"{name}.json"),
+                    *extra]) == 0
         reports[name] = json.loads((tmp_path / f"{name}.json").read_text())
     assert reports["eager"]["ran"]["optimize"] is None and reports["compiled"]["ran"]["optimize"] == "float32"
     assert all(r["ran"]["device"] == "cpu" and r["ran"]["compute_dtype"] == "float32" for r in reports.values())

@@ -95,10 +95,14 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     for name, value in (degrade or {}).items():  # checked here, before any env is built
         temporal_degradation(name, str(value))
 
+    # Read here, not in make(): a ParallelEnv pickles make() for its workers, and with it anything it closes
+    # over; an optimised policy (its compiled step) does not pickle.
+    obs_frames = policy.config.obs_frames
+
     def make(i=0):
         temporal = tuple(temporal_degradation(n, str(v), seed=seed + 1000 * i + j)
                          for j, (n, v) in enumerate((degrade or {}).items()))
-        env = make_env(env_name, obs=obs, max_steps=max_steps, seed=seed + 1000 * i, obs_frames=policy.config.obs_frames,
+        env = make_env(env_name, obs=obs, max_steps=max_steps, seed=seed + 1000 * i, obs_frames=obs_frames,
                        terminate_on_success=True, transforms=transforms + temporal, **env_kwargs)
         if recorder is not None and i == 0:
             env.append_transform(recorder)
