@@ -130,33 +130,35 @@ class NoiseSchedule(nn.Module):
         return (a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps).to(dtype)
 
 
-@functools.lru_cache(maxsize=None)  # the CPU does not change; /proc/cpuinfo is read once
-def _native_bf16() -> bool:
-    """Whether the CPU computes bfloat16 natively: AVX-512 BF16, AMX or AVX-NE-CONVERT. (oneDNN's own check,
-    ``torch.ops.mkldnn._is_mkldnn_bf16_supported``, says yes for any AVX-512 CPU, where bfloat16 is emulated.)"""
-    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+def _cpu_has(torch_checks: tuple, flag: str) -> bool | None:
+    """Whether one of torch's CPU checks says yes, or /proc/cpuinfo lists ``flag``; None where neither can tell."""
+    checks = [getattr(torch.cpu, name, None) for name in torch_checks]
     if any(check is not None and check() for check in checks):
         return True
     try:
         with open("/proc/cpuinfo") as f:
-            return " avx_ne_convert" in f.read(1 << 16)
-    except OSError:  # not Linux: what oneDNN says, or unknown (do not warn)
+            return f" {flag}" in f.read(1 << 16)
+    except OSError:  # not Linux
+        return None
+
+
+@functools.lru_cache(maxsize=None)  # the CPU does not change; /proc/cpuinfo is read once
+def _native_bf16() -> bool:
+    """Whether the CPU computes bfloat16 natively: AVX-512 BF16, AMX or AVX-NE-CONVERT. (oneDNN's own check,
+    ``torch.ops.mkldnn._is_mkldnn_bf16_supported``, says yes for any AVX-512 CPU, where bfloat16 is emulated.)"""
+    found = _cpu_has(("_is_avx512_bf16_supported", "_is_amx_tile_supported"), "avx_ne_convert")
+    if found is None:  # what oneDNN says, or unknown (do not warn)
         check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
         return bool(check()) if check is not None else True
+    return found
 
 
 @functools.lru_cache(maxsize=None)
 def _native_fp16() -> bool:
     """Whether the CPU computes float16 natively: AMX-FP16 or AVX-512 FP16 (Sapphire Rapids and later); AVX-512
     BF16 alone (Zen 4, Cooper Lake) converts float16 but multiplies it in float32."""
-    check = getattr(torch.cpu, "_is_amx_fp16_supported", None)
-    if check is not None and check():
-        return True
-    try:
-        with open("/proc/cpuinfo") as f:
-            return " avx512_fp16" in f.read(1 << 16)
-    except OSError:
-        return True  # unknown: do not warn
+    found = _cpu_has(("_is_amx_fp16_supported",), "avx512_fp16")
+    return True if found is None else found  # unknown: do not warn
 
 
 # Set while an optimised float32 step compiles on a CPU: its GEMMs then take Inductor's C++ template.
