@@ -107,3 +107,9 @@ def test_cdp_eval_degrade_runs_and_names_a_bad_value(reach_data, tmp_path, capsy
     assert cli(["eval", "--checkpoint", str(out / "checkpoint.pt"), "--episodes", "1", "--max-steps", "8",
                 "--degrade", "latency=2", "frozen=0.2,3", "--quiet"]) == 0
     assert "latency=2 frozen=0.2,3" in capsys.readouterr().out
+    # Given twice, --degrade adds (it replaced the first group before), and a name in both groups is refused.
+    assert cli(["eval", "--checkpoint", str(out / "checkpoint.pt"), "--episodes", "1", "--max-steps", "8",
+                "--degrade", "latency=2", "--degrade", "frozen=0.2,3", "--quiet"]) == 0
+    assert "latency=2 frozen=0.2,3" in capsys.readouterr().out
+    one_line_error(capsys, ["eval", "--checkpoint", str(out / "checkpoint.pt"), "--degrade", "latency=2",
+                            "--degrade", "latency=3"], "--degrade latency: given twice")

@@ -570,7 +570,7 @@ def cmd_eval(args):
     from .envs.transforms import TEMPORAL, temporal_degradation
 
     degrade = {}
-    for pair in args.degrade or []:
+    for pair in [pair for group in args.degrade or [] for pair in group]:  # --degrade A --degrade B: both
         name, _, value = pair.partition("=")
         if name not in TEMPORAL or not value:
             raise CLIError(f"--degrade {pair}: give NAME=VALUE, NAME one of "
@@ -750,7 +750,7 @@ def _parser():
     e.add_argument("--optimize", choices=("float32", "bfloat16", "auto"),
                    help="compile the denoising step first (optimize_for_inference): a minute or two at the start, "
                         "faster steps after; auto keeps bfloat16 only where it is native and 10 %% faster")
-    e.add_argument("--degrade", nargs="+", metavar="NAME=VALUE",
+    e.add_argument("--degrade", nargs="+", action="append", metavar="NAME=VALUE",
                    help="temporal degradations at evaluation: frozen=P[,K] dropped=P latency=D blackout=K[,zeros|last]")
     e.add_argument("--video", type=int, default=0, metavar="N",
                    help="render N episodes from the simulator's camera (any observation type) to MP4s")
