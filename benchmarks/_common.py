@@ -69,6 +69,33 @@ def time_ms(fn, rounds: int = 3, iters: int = 20, warmup: int = 3, round_budget_
     return statistics.median(per_round), min(per_round), max(per_round)
 
 
+def interleaved(fns: dict, rounds: int, budget_s: float = 1.0) -> dict:
+    """ms per call of each callable in each of ``rounds`` rounds (about ``budget_s`` a callable a round), the
+    order rotating each round, so the VM's drift (up to 1.75x over minutes here) hits every callable alike:
+    ratios of callables from the same round are what a comparison should read."""
+    iters = {}
+    for name, fn in fns.items():
+        for _ in range(2):  # past first-call effects (allocator growth, kernel caches)
+            fn()
+        t0 = time.perf_counter()
+        fn()
+        iters[name] = max(3, int(budget_s / max(time.perf_counter() - t0, 1e-6)))
+    times = {name: [] for name in fns}
+    names = list(fns)
+    for r in range(rounds):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            t0 = time.perf_counter()
+            for _ in range(iters[name]):
+                fns[name]()
+            times[name].append((time.perf_counter() - t0) / iters[name] * 1e3)
+    return times
+
+
+def summary(times) -> tuple[float, float, float]:
+    """Median, min and max of a list of times."""
+    return statistics.median(times), min(times), max(times)
+
+
 def fmt(t) -> str:
     med, lo, hi = t
     return f"{med:.1f} ({lo:.1f}-{hi:.1f})"

@@ -44,7 +44,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
-from _common import header, optimize, save_fig, write
+from _common import header, interleaved, optimize, save_fig, summary, write
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = dict(d_model=256, n_layers=8, n_heads=4)
@@ -213,24 +213,8 @@ def read_gbps(rounds: int = 5) -> float:
     return a.numel() * 4 / best / 1e9
 
 
-def interleaved(fns: dict, rounds: int, budget_s: float = 1.0) -> dict:
-    """Median, min and max ms per call of each callable over ``rounds`` rounds, the order rotating each round."""
-    iters = {}
-    for name, fn in fns.items():
-        for _ in range(2):  # past first-call effects (allocator growth, kernel caches)
-            fn()
-        t0 = time.perf_counter()
-        fn()
-        iters[name] = max(3, int(budget_s / max(time.perf_counter() - t0, 1e-6)))
-    times = {name: [] for name in fns}
-    names = list(fns)
-    for r in range(rounds):
-        for name in names[r % len(names):] + names[:r % len(names)]:
-            t0 = time.perf_counter()
-            for _ in range(iters[name]):
-                fns[name]()
-            times[name].append((time.perf_counter() - t0) / iters[name] * 1e3)
-    return {name: (statistics.median(t), min(t), max(t)) for name, t in times.items()}
+def _summarised(times: dict) -> dict:
+    return {name: summary(t) for name, t in times.items()}
 
 
 def main():
@@ -275,7 +259,7 @@ def main():
             weights = {name: fn.weight_bytes for name, fn in fns.items()}  # float32: 4 bytes a parameter
             floor = {name: mkl_floor_ms(fn) for name, fn in fns.items()}
             cube, gbps = cube_gflops(), read_gbps()
-            groups = [interleaved(fns, args.rounds)]
+            groups = [_summarised(interleaved(fns, args.rounds))]
             if L in args.optimized_at:
                 optimised = {"ours optimised": our_step(cdp, L, True),
                              "ours optimised, MKL": our_step(cdp, L, True, mkl=True)}
@@ -285,7 +269,7 @@ def main():
                     for name in optimised:
                         d[name] = d["ours eager"]
                 weights.update({name: fn.weight_bytes for name, fn in optimised.items()})
-                groups.append(interleaved({"official": official, **optimised}, args.rounds))
+                groups.append(_summarised(interleaved({"official": official, **optimised}, args.rounds)))
             # before and after: the faster of the two is the machine's rate
             cube, gbps = max(cube, cube_gflops()), max(gbps, read_gbps())
             rows = [(name, t, group["official"]) for group in groups for name, t in group.items()
