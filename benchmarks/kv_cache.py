@@ -9,7 +9,6 @@ is read from the same rounds. Writes benchmarks/results/kv_cache.md and kv_cache
 from __future__ import annotations
 
 import argparse
-import statistics
 
 import torch
 
@@ -66,10 +65,10 @@ def main():
             times = timed({L: steps(cfg, B, optimized) for L, cfg in cfgs.items()}, rounds)
             base = times[histories[0]][0]
             for L, (cached, uncached) in times.items():
-                grows = statistics.median(c / b for c, b in zip(cached, base))  # in-round ratios
+                grows = summary([c / b for c, b in zip(cached, base)])  # in-round ratios
                 rows.append((name, B, L, 10, summary(cached), grows, summary(uncached), predicted(cfgs[L])))
                 curves.setdefault(f"batch {B}" + (", optimised" if optimized else ""), []).append(
-                    (L, summary(cached)[0], summary(uncached)[0], grows))
+                    (L, summary(cached)[0], summary(uncached)[0], grows[0]))
             growth[f"batch {B}" + (", optimised" if optimized else "")] = rows[-1][5]
     # --quick leaves out the compiled steps (a minute of compiling on CI's CPUs; tests/test_cache.py checks them).
     settings = ((False, torch.float32),) + (() if args.quick else ((True, torch.float32), (True, torch.bfloat16)))
@@ -96,16 +95,16 @@ def main():
              "and the uncached path\n",
              f"- ms: median (min-max) of {rounds} interleaved rounds, about 1 s a step a round: each setting's "
              "steps (every history, cached and uncached) take turns in each round, the order rotating; growth = "
-             "the cached step over the same setting's at L 8 in the same round, median over rounds "
+             "the cached step over the same setting's at L 8 in the same round, median (min-max) over rounds "
              "(issue 37's goal: <= 1.1x at L 256, batch 1 and 16)\n",
              "| setting | batch | history L | DDIM steps | cached ms | cached growth from L 8 | uncached ms | "
              "speed-up | predicted |",
              "|---|---|---|---|---|---|---|---|---|"]
     for name, B, L, K, c, grows, u, pred in rows:
-        g = "" if grows is None else f"{grows:.2f}x"
+        g = "" if grows is None else f"{grows[0]:.2f}x ({grows[1]:.2f}-{grows[2]:.2f})"
         lines.append(f"| {name} | {B} | {L} | {K} | {fmt(c)} | {g} | {fmt(u)} | {u[0] / c[0]:.2f}x | {pred:.2f}x |")
     lines.append(f"\ncached growth from L {histories[0]} to L {histories[-1]}: "
-                 + ", ".join(f"{k} {v:.2f}x" for k, v in growth.items()))
+                 + ", ".join(f"{k} {v[0]:.2f}x ({v[1]:.2f}-{v[2]:.2f} over rounds)" for k, v in growth.items()))
     import matplotlib
 
     matplotlib.use("Agg")
