@@ -69,6 +69,19 @@ def time_ms(fn, rounds: int = 3, iters: int = 20, warmup: int = 3, round_budget_
     return statistics.median(per_round), min(per_round), max(per_round)
 
 
+def positive_int(text: str) -> int:
+    """An argparse type: a count of at least 1 (rounds, threads), refused before anything is compiled or timed."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a whole number of at least 1")
+    return value
+
+
 def interleaved(fns: dict, rounds: int, budget_s: float = 1.0) -> dict:
     """ms per call of each callable in each of ``rounds`` rounds (about ``budget_s`` a callable a round), the
     order rotating each round, so the VM's drift (up to 1.75x over minutes here) hits every callable alike:

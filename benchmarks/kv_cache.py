@@ -12,7 +12,8 @@ import argparse
 
 import torch
 
-from _common import RESULTS, cpu_isa, fmt, header, interleaved, optimize, set_threads, summary, write
+from _common import (RESULTS, cpu_isa, fmt, header, interleaved, optimize, positive_int, set_threads, summary,
+                     write)
 from cdp import CDPConfig
 from cdp.modules import DiffusionSampler, steady_ar_step
 
@@ -44,8 +45,8 @@ def timed(group: dict, rounds: int) -> dict:
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="a tiny setting (for the test suite)")
-    p.add_argument("--rounds", type=int, default=5, help="interleaved rounds (about 1 s a step a round)")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--rounds", type=positive_int, default=5, help="interleaved rounds (about 1 s a step a round)")
+    p.add_argument("--threads", type=positive_int, default=None,
                    help="torch threads (default: as torch starts, one a usable core)")
     args = p.parse_args()
     if args.threads:

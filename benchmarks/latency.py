@@ -13,7 +13,7 @@ import statistics
 
 import torch
 
-from _common import cpu_isa, fmt, header, interleaved, optimize, save_bars, set_threads, summary, write
+from _common import cpu_isa, fmt, header, interleaved, optimize, positive_int, save_bars, set_threads, summary, write
 from cdp import CDPConfig
 from cdp.modules import DiffusionSampler
 from cdp.modules import steady_ar_step
@@ -22,8 +22,8 @@ from cdp.modules import steady_ar_step
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="a tiny model, eager only (for the test suite)")
-    p.add_argument("--rounds", type=int, default=5, help="interleaved rounds (about 1 s a step a round)")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--rounds", type=positive_int, default=5, help="interleaved rounds (about 1 s a step a round)")
+    p.add_argument("--threads", type=positive_int, default=None,
                    help="torch threads (default: as torch starts, one a usable core)")
     args = p.parse_args()
     if args.threads:
