@@ -16,8 +16,9 @@ chunk 8, 8 targets, 10 DDIM steps), without the observation encoder:
   ``horizon = L + 8``), under ``no_grad``, in ``eval()``;
 - ours: :func:`cdp.modules.steady_ar_step` (what every benchmark here times), eager and after
   ``optimize_for_inference()`` (float32; compiled at the official size only: a compile per shape costs
-  one to two minutes here), and optimised with MKL's packed GEMM in place of Inductor's C++ template
-  (what ``optimize_for_inference`` compiled before), in the same rounds;
+  one to two minutes here), optimised with the C++ template's micro-kernel as Inductor writes it (not
+  declared noexcept: what ``optimize_for_inference`` compiled before), and optimised with MKL's packed
+  GEMM in place of the template (what it compiled before that), in the same rounds;
 - ``--ref``: the same step of a commit of this repository (composition.py's ``import_ref``).
 
 The callables are timed in interleaved rounds (the order rotating each round), so the VM's drift hits
@@ -119,10 +120,12 @@ def official_step(DP, Scheduler, L: int):
     return run
 
 
-def our_step(pkg, L: int, optimized: bool, mkl: bool = False, dtype=None):
+def our_step(pkg, L: int, optimized: bool, mkl: bool = False, dtype=None, stock_kernel: bool = False):
     """Our steady AR step; ``mkl``: optimised with the kernels optimize_for_inference used in float32 before it
     took Inductor's C++ template (MKL's packed GEMM, freezing alone), for a comparison in the same rounds;
-    ``dtype``: optimised in that dtype (``optimize_for_inference(torch.bfloat16)``; the module stays float32)."""
+    ``dtype``: optimised in that dtype (``optimize_for_inference(torch.bfloat16)``; the module stays float32);
+    ``stock_kernel``: compiled (here, at once) with the template's micro-kernel as Inductor writes it, not
+    declared noexcept (``cdp.modules.diffusion._MICRO_GEMM_SIGNATURE``): what the step ran before that fix."""
     cfg = pkg.CDPConfig(history=L, chunk=CHUNK, n_valid=TARGETS, n_redundant=0, cyclic_period=L + TARGETS,
                         num_inference_steps=STEPS, dropout=0.0, **SIZE)
     torch.manual_seed(0)
@@ -132,6 +135,11 @@ def our_step(pkg, L: int, optimized: bool, mkl: bool = False, dtype=None):
         if mkl:
             sampler._inductor = {"freezing": True, "cpp_wrapper": True}  # read when the first call compiles
     run = pkg.modules.steady_ar_step(sampler, 1, True)
+    if stock_kernel:
+        from unittest import mock
+
+        with mock.patch.object(pkg.modules.diffusion, "_MICRO_GEMM_SIGNATURE", ""):  # never matched once
+            run()  # compiles
     # what the graph reads: bfloat16 weights, frozen in, where the step runs in bfloat16
     size = dtype.itemsize if optimized and dtype is not None else None
     run.weight_bytes = sum(p.numel() * (size or p.element_size()) for p in sampler.parameters())
@@ -262,6 +270,7 @@ def main():
             groups = [_summarised(interleaved(fns, args.rounds))]
             if L in args.optimized_at:
                 optimised = {"ours optimised": our_step(cdp, L, True),
+                             "ours optimised, stock kernel": our_step(cdp, L, True, stock_kernel=True),
                              "ours optimised, MKL": our_step(cdp, L, True, mkl=True)}
                 if args.bf16:
                     optimised["ours optimised, bf16"] = our_step(cdp, L, True, dtype=torch.bfloat16)
@@ -294,7 +303,9 @@ def main():
              "measured there too; MKL floor = the step's own GEMM shapes (rows x in -> out, counted as it runs) "
              "timed on MKL's prepacked float32 kernels with the weights cold "
              "(distinct weights cycled through 64 MB), summed; 'ours optimised' runs Inductor's C++ GEMM template, "
-             "'ours optimised, MKL' the kernels it ran before (MKL's packed GEMM), in the same rounds"
+             "'ours optimised, stock kernel' the template's micro-kernel as Inductor writes it (GCC then stores "
+             "its accumulators at every k; `optimize_for_inference` declares it noexcept), 'ours optimised, MKL' "
+             "the kernels it ran before the template (MKL's packed GEMM), in the same rounds"
              + ("; 'ours optimised, bf16' is `optimize_for_inference(torch.bfloat16)` (its weight bound at 2 bytes a "
                 "weight; its GEMM bound and MKL floor are float32's)" if args.bf16 else "")
              + "; goals (issue 37): optimised <= 0.3x official, eager <= 0.8x at every L, optimised within 3x of "

@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
+from torch._inductor.custom_graph_pass import CustomGraphPass
 
 from torchrl.envs.utils import ExplorationType, exploration_type
 
@@ -207,21 +208,75 @@ def _hook_autotuning():
         _HOOKED = True
 
 
-# Inductor's options for autotuned CPU GEMMs (what the C++ template needs besides frozen weights).
+# Inductor's C++ GEMM micro-kernel (``CppMicroGemmFP32Vec``: float32, and bfloat16 or float16 weights, on
+# AVX2 and AVX-512) keeps its accumulators in an array its lambdas capture by reference. Compiled by GCC 12
+# at -O3, with exceptions on (as Inductor builds), that array is kept in memory beside the registers and
+# stored whole at every k: 24 512-bit stores beside the 24 FMAs of an 8 x 48 tile, so an 8-row GEMM (the AR
+# step's) ran at 40 GFLOP/s instead of 105-113 on a Zen 4 core. Declared ``noexcept`` (nothing in it
+# throws), the stores go: the official-size AR step took 40 ms instead of 57.5 on 1 thread, the same
+# actions bit for bit. (Found in the disassembly; its signature is matched exactly, and a torch whose
+# template differs is left as it is.)
+_MICRO_GEMM_SIGNATURE = "    int64_t ldc\n) {"
+
+
+class _MicroGemmKey(CustomGraphPass):
+    """A post-grad pass that does nothing, for its ``uuid``: Inductor's FX graph cache keys a compile on its
+    config and custom passes, not on the template text, so without it a graph compiled before the
+    micro-kernel was declared noexcept would come back from the on-disk cache with the slow kernels."""
+
+    def __call__(self, graph):
+        return None
+
+    def uuid(self):
+        return "cdp: CppMicroGemmFP32Vec kernel noexcept, 1"
+
+
+# Inductor's options for autotuned CPU GEMMs (what the C++ template needs besides frozen weights); the
+# post-grad pass keys the cache on the micro-kernel patch (a pass of the user's own set there does not run
+# on cdp's compiled step).
 AUTOTUNE = dict(max_autotune=True, max_autotune_gemm_backends="CPP,ATEN", autotune_num_choices_displayed=0,
-                max_autotune_report_choices_stats=False)
+                max_autotune_report_choices_stats=False, post_grad_custom_post_pass=_MicroGemmKey())
+
+
+@functools.lru_cache(maxsize=None)
+def _micro_gemm_class():
+    """Inductor's float32-vector micro-GEMM class, or None where this torch has none by that name."""
+    try:
+        import torch._inductor.select_algorithm  # noqa: F401  (cpp_micro_gemm alone imports in a cycle)
+        from torch._inductor.codegen.cpp_micro_gemm import CppMicroGemmFP32Vec
+    except ImportError:
+        return None
+    return CppMicroGemmFP32Vec if isinstance(getattr(CppMicroGemmFP32Vec, "TEMPLATE_KERNEL", None), str) else None
+
+
+@contextlib.contextmanager
+def _noexcept_micro_gemm():
+    """Inside the block, Inductor writes its C++ micro-GEMM kernel ``noexcept`` (see :data:`_MICRO_GEMM_SIGNATURE`)."""
+    gemm = _micro_gemm_class()
+    stock = gemm.TEMPLATE_KERNEL if gemm is not None else ""
+    if stock.count(_MICRO_GEMM_SIGNATURE) != 1:  # another torch's template, or already patched (nested)
+        yield
+        return
+    gemm.TEMPLATE_KERNEL = stock.replace(_MICRO_GEMM_SIGNATURE, _MICRO_GEMM_SIGNATURE[:-1] + "noexcept {")
+    try:
+        yield
+    finally:
+        gemm.TEMPLATE_KERNEL = stock
 
 
 @contextlib.contextmanager
 def cpp_gemm_template(on: bool = True):
     """Compile, inside the block, a float32 CPU graph's GEMMs to Inductor's C++ template, untimed
     (:func:`_prefer_cpp_gemm`); the graph must be compiled with ``freezing=True`` and :data:`AUTOTUNE`.
-    ``optimize_for_inference`` and ``export(aot=True)`` both compile their step this way."""
+    ``optimize_for_inference`` and ``export(aot=True)`` both compile their step this way. Whatever ``on``,
+    the template's micro-kernel is written ``noexcept`` (2.5x faster with GCC: :data:`_MICRO_GEMM_SIGNATURE`),
+    for the bfloat16 step's autotuned template GEMMs too."""
     if on:
         _hook_autotuning()
     token = _PREFER_CPP_GEMM.set(on)
     try:
-        yield
+        with _noexcept_micro_gemm():
+            yield
     finally:
         _PREFER_CPP_GEMM.reset(token)
 
