@@ -1,7 +1,7 @@
 """The cached AR step's small GEMMs on each CPU backend: MKL, MKL prepacked, oneDNN prepacked, Inductor's C++ template.
 
     python benchmarks/gemm_backends.py [--quick] [--rounds 5]
-    python benchmarks/gemm_backends.py --in-graph [--quick]      # in a compiled graph, weights hot and cold
+    python benchmarks/gemm_backends.py --in-graph [--quick] [--name N]   # in a compiled graph, weights hot and cold
 
 At batch 1 the AR step's linear layers multiply 8-16 rows (the targets, plus the new history in the
 first denoising step) by the official size's weights (width 256, MLP 1024). Each backend is what one
@@ -21,12 +21,14 @@ of MLP-shaped blocks (``x + W2 relu(W1 x)``, ``x + W3 x``: 256 -> 1024 -> 256 an
 and 16 rows, its weights either hot (4.5 MB, inside the last-level cache) or cold (54 MB, more than
 it: every weight comes from memory once per pass, as the official-size step's 36 MB do once per
 denoising step), eager (``F.linear``, our (in, out) weight layout), compiled with MKL's packed GEMM
-(freezing alone) and compiled with Inductor's C++ template (freezing, the template preferred as
-``optimize_for_inference`` does). Writes results/gemm_in_graph.md and .png.
+(freezing alone), compiled with Inductor's C++ template (freezing, the template preferred as
+``optimize_for_inference`` does, its micro-kernel declared noexcept) and with the template's micro-kernel
+as Inductor writes it (GCC stores its accumulators at every k). Writes results/gemm_in_graph.md and .png.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import subprocess
 import sys
@@ -118,16 +120,20 @@ class Chain(torch.nn.Module):
         return x
 
 
-def compiled(chain, x, template: bool):
+def compiled(chain, x, template: bool, stock_kernel: bool = False):
     """``chain`` compiled as ``optimize_for_inference`` compiles the step: frozen weights, the C++ wrapper, and
-    either MKL's packed GEMM (freezing alone) or Inductor's C++ template (preferred, as in float32 now)."""
+    either MKL's packed GEMM (freezing alone) or Inductor's C++ template (preferred, as in float32 now);
+    ``stock_kernel``: the template's micro-kernel as Inductor writes it, not declared noexcept."""
     import copy
+    from unittest import mock
 
+    from cdp.modules import diffusion
     from cdp.modules.diffusion import AUTOTUNE, cpp_gemm_template
 
     options = {"freezing": True, "cpp_wrapper": True, **(AUTOTUNE if template else {})}
     fn = torch.compile(copy.deepcopy(chain), dynamic=False)
-    with cpp_gemm_template(template), torch._inductor.config.patch(**options):
+    stock = mock.patch.object(diffusion, "_MICRO_GEMM_SIGNATURE", "") if stock_kernel else contextlib.nullcontext()
+    with stock, cpp_gemm_template(template), torch._inductor.config.patch(**options):
         t0 = time.perf_counter()
         fn(x)
         seconds = time.perf_counter() - t0
@@ -163,6 +169,7 @@ def in_graph(args):
                     calls = {"eager F.linear": (chain, 0.0)}
                     calls["compiled, MKL packed"] = compiled(chain, x, template=False)
                     calls["compiled, C++ template"] = compiled(chain, x, template=True)
+                    calls["compiled, C++ template, stock kernel"] = compiled(chain, x, template=True, stock_kernel=True)
                     flops = 2 * rows_n * mb * 1e6 / 4
                     timed = {name: [] for name in calls}
                     for _ in range(rounds):  # interleaved, so the VM's drift hits all alike
@@ -179,7 +186,8 @@ def in_graph(args):
     lines = ["# The step's GEMMs inside one compiled graph, weights hot and cold\n", header("float32"),
              f"- a chain of MLP-shaped blocks (256 -> 1024 -> 256 and 256 -> 256, residual), {', '.join(f'{k}: {v} blocks' for k, v in sizes.items())}; "
              f"median of {rounds} interleaved rounds of 20 passes; us per GEMM = a pass / its GEMMs; GB/s = weights read "
-             "a pass / its time; compile = the first call's seconds; rel. err = max |out - eager| / max |eager|; CPU ISA: "
+             "a pass / its time; compile = the first call's seconds; rel. err = max |out - eager| / max |eager|; 'stock "
+             "kernel': the template's micro-kernel as Inductor writes it (cdp compiles it noexcept); CPU ISA: "
              + cpu_isa() + "\n",
              "| weights | MB | threads | rows | backend | us per GEMM | weights GB/s | GFLOP/s | compile s | rel. err |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -198,7 +206,7 @@ def in_graph(args):
                   rotation=30, fontsize=7, ha="right")
     ax.set_ylabel("weights read, GB/s")
     ax.legend(fontsize=7)
-    name = "gemm_in_graph_quick" if args.quick else "gemm_in_graph"
+    name = args.name or ("gemm_in_graph_quick" if args.quick else "gemm_in_graph")
     lines.append(save_fig(fig, name))
     write(name, "\n".join(lines) + "\n")
 
@@ -208,6 +216,7 @@ def main():
     p.add_argument("--quick", action="store_true")
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--in-graph", action="store_true", help="time the GEMMs inside one compiled graph instead")
+    p.add_argument("--name", default=None, help="the --in-graph table's name (default gemm_in_graph[_quick])")
     args = p.parse_args()
     if args.in_graph:
         return in_graph(args)

@@ -1,7 +1,9 @@
 """The exported step: torch.export programs of the encoder and the cached AR step, run by a torch-only runtime."""
 import json
+import re
 import subprocess
 import sys
+import zipfile
 
 import pytest
 import torch
@@ -73,6 +75,11 @@ def test_exported_aot_packages_act_as_the_actor_in_a_fresh_process_without_cdp(t
     meta = json.loads((tmp_path / "exported" / "export.json").read_text())
     assert meta["use_cache"] and meta["state_shapes"]["kv_cache"][-2] == 8 - 4  # the slots the next AR step reads
     assert (tmp_path / "exported" / "ar_step.aoti.pt2").exists() and meta["aot_max_abs_diff"] <= 1e-5
+    # Compiled as optimize_for_inference compiles: the C++ template's micro-kernels declared noexcept.
+    with zipfile.ZipFile(tmp_path / "exported" / "ar_step.aoti.pt2") as package:
+        sources = "".join(package.read(n).decode() for n in package.namelist() if n.endswith(".cpp"))
+    kernels = re.findall(r"inline void (\w+_micro_gemm\w*_kernel)\(.*?\)\s*(noexcept)?\s*\{", sources, re.S)
+    assert kernels and all(flag for _, flag in kernels), kernels
     # Three AR steps, a reset inside a chunk's queue (step 14), then two more.
     obs = torch.randn(22, 1, 2, OBS, generator=torch.Generator().manual_seed(3)) * 2
     resets = [0, 14]

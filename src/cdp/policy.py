@@ -150,9 +150,10 @@ class CausalDiffusionPolicy(TensorDictSequential):
                                threads: int | str | None = "auto") -> "CausalDiffusionPolicy":
         """Compile the denoising step with the weights frozen in (see :meth:`DiffusionSampler.optimize_for_inference`).
 
-        For deployment and evaluation, after training: about 1.5x faster
-        AR steps at batch 1 on a CPU, 2.3x with ``dtype=torch.bfloat16`` on
-        a CPU with AMX (``benchmarks/results/kv_cache.md``), with the policy,
+        For deployment and evaluation, after training: 2.5-3x faster AR
+        steps at batch 1 on a Zen 4 CPU (``benchmarks/results/official_zen4.md``),
+        2.3x with ``dtype=torch.bfloat16`` on a CPU with AMX
+        (``benchmarks/results/kv_cache.md``), with the policy,
         its inputs and outputs still float32; an actor made afterwards keeps
         its K/V cache and chunk tokens in the step's bfloat16 (half the
         state per frame). Each new batch size compiles once, at its first AR

@@ -211,11 +211,12 @@ def _hook_autotuning():
 # Inductor's C++ GEMM micro-kernel (``CppMicroGemmFP32Vec``: float32, and bfloat16 or float16 weights, on
 # AVX2 and AVX-512) keeps its accumulators in an array its lambdas capture by reference. Compiled by GCC 12
 # at -O3, with exceptions on (as Inductor builds), that array is kept in memory beside the registers and
-# stored whole at every k: 24 512-bit stores beside the 24 FMAs of an 8 x 48 tile, so an 8-row GEMM (the AR
-# step's) ran at 40 GFLOP/s instead of 105-113 on a Zen 4 core. Declared ``noexcept`` (nothing in it
-# throws), the stores go: the official-size AR step took 40 ms instead of 57.5 on 1 thread, the same
-# actions bit for bit. (Found in the disassembly; its signature is matched exactly, and a torch whose
-# template differs is left as it is.)
+# stored whole at every k: 24 512-bit stores beside the 24 FMAs of an 8 x 48 tile, so the kernel alone ran
+# an 8-row GEMM (the AR step's) at 40 GFLOP/s instead of 105-113 on a Zen 4 core. Declared ``noexcept``
+# (nothing in it throws), the stores go: in a compiled graph the GEMMs ran 1.3-2.4x faster
+# (benchmarks/results/gemm_in_graph_zen4.md) and the official-size AR step 1.3-1.5x (official_zen4*.md),
+# the same actions bit for bit. (Found in the disassembly; the signature is matched exactly, and a torch
+# whose template differs is left as it is.)
 _MICRO_GEMM_SIGNATURE = "    int64_t ldc\n) {"
 
 
@@ -353,8 +354,9 @@ class DiffusionSampler(TensorDictModuleBase):
         and the faster is compiled in (Inductor caches the timings on disk).
         At a few rows oneDNN's bfloat16 linear has a fixed cost of ~30 us a
         call, the template's AMX micro-kernel 4-15 us, so on an AMX CPU
-        bfloat16 steps ran 1.5x faster than float32's, and 1.2-1.35x on an
-        AVX-512 BF16 EPYC (Zen 4, ``benchmarks/results/official_zen4.md``); on a CPU without
+        bfloat16 steps ran 1.5x faster than float32's; on an AVX-512 BF16
+        EPYC (Zen 4, ``benchmarks/results/official_zen4.md``) 1.2-1.35x before
+        the float32 micro-kernel fix below, 0.78-0.91x after it; on a CPU without
         (AVX2, or AVX-512 without BF16) bfloat16 ran slower whatever the
         kernel (``benchmarks/results/gemm_backends.md``), so there it warns and
         its GEMMs stay on oneDNN, untimed: autotuning took 4-8 minutes at the
@@ -367,7 +369,10 @@ class DiffusionSampler(TensorDictModuleBase):
         official-size AR step (36 MB of weights) ran 1.5x faster on 1 thread
         and 1.6x on 2 than with MKL on an AMD EPYC
         (``benchmarks/gemm_backends.py --in-graph`` measures both on yours),
-        for ~60 % more compile time. Narrower layers keep MKL.
+        for ~60 % more compile time. Narrower layers keep MKL. The template's
+        micro-kernel is compiled ``noexcept`` (:func:`cpp_gemm_template`): as
+        Inductor writes it, GCC stores its accumulators at every step of k,
+        and the official-size step ran 1.3-1.5x slower.
         ``dtype="auto"`` picks the precision by measurement too: where the
         device computes bfloat16 natively (AVX-512 BF16 or AMX; a CUDA GPU
         with bfloat16) it compiles the step in float32 and in bfloat16 at
@@ -376,7 +381,7 @@ class DiffusionSampler(TensorDictModuleBase):
         is at least 10 % faster, since it changes the actions by up to ~3e-2
         (normalised); elsewhere it is float32, compiled once. The choice is
         logged and read back as :attr:`compute_dtype`. (Measured: bfloat16
-        1.5x float32's speed on an AMX Xeon, 1.2-1.35x on a Zen 4 EPYC.)
+        1.5x float32's speed on an AMX Xeon, 0.78-0.91x on a Zen 4 EPYC.)
         ``threads="auto"`` (the default, on a CPU) times the eager AR step at
         1, 2, 4, ... up to ``torch.get_num_threads()`` threads, before
         compiling (compiled kernels keep the thread count they were built
