@@ -270,8 +270,8 @@ def cpp_gemm_template(on: bool = True):
     """Compile, inside the block, a float32 CPU graph's GEMMs to Inductor's C++ template, untimed
     (:func:`_prefer_cpp_gemm`); the graph must be compiled with ``freezing=True`` and :data:`AUTOTUNE`.
     ``optimize_for_inference`` and ``export(aot=True)`` both compile their step this way. Whatever ``on``,
-    the template's micro-kernel is written ``noexcept`` (2.5x faster with GCC: :data:`_MICRO_GEMM_SIGNATURE`),
-    for the bfloat16 step's autotuned template GEMMs too."""
+    the template's micro-kernel is written ``noexcept`` (with GCC the kernel runs 2.5x faster:
+    :data:`_MICRO_GEMM_SIGNATURE`), for the bfloat16 step's autotuned template GEMMs too."""
     if on:
         _hook_autotuning()
     token = _PREFER_CPP_GEMM.set(on)
