@@ -1,4 +1,6 @@
 """Small builders shared by the tests."""
+import re
+
 import torch
 from tensordict import TensorDict
 
@@ -90,3 +92,9 @@ def one_line_error(capsys, argv, *needles):
     for needle in needles:
         assert needle in err[0], err[0]
     return err[0]
+
+
+def micro_gemm_kernels(source: str) -> list:
+    """(name, declared noexcept) of each Inductor C++ micro-GEMM kernel defined in generated ``source``."""
+    found = re.findall(r"inline void (\w+_micro_gemm\w*_kernel)\(.*?\)\s*(noexcept)?\s*\{", source, re.S)
+    return [(name, bool(flag)) for name, flag in found]

@@ -1,6 +1,5 @@
 """The exact cache: cached and uncached sampling give the same actions over AR steps."""
 import copy
-import re
 import warnings
 
 import pytest
@@ -9,6 +8,7 @@ from torch._inductor.utils import run_and_get_code
 
 from cdp import CDPConfig
 from cdp.modules import DiffusionSampler
+from helpers import micro_gemm_kernels
 
 
 def trained_looking(sampler):
@@ -123,8 +123,8 @@ def test_optimized_samplers_match_eager_each_with_graphs_of_its_own_compiled_at_
         assert counters["stats"]["unique_graphs"] == 2
         # The template's micro-kernels are declared noexcept (GCC otherwise stores every accumulator at every
         # k: 2.5x slower), and only those: the stock template is what other compiles in the process get.
-        kernels = re.findall(r"inline void (\w+_micro_gemm\w*_kernel)\((.*?)\)\s*(noexcept)?\s*\{", "".join(code), re.S)
-        assert kernels and all(k[2] for k in kernels), [(name, bool(flag)) for name, _, flag in kernels]
+        kernels = micro_gemm_kernels("".join(code))
+        assert kernels and all(flag for _, flag in kernels), kernels
         from cdp.modules.diffusion import _MICRO_GEMM_SIGNATURE, _micro_gemm_class
         assert _micro_gemm_class().TEMPLATE_KERNEL.count(_MICRO_GEMM_SIGNATURE) == 1
         # The template's kernels: at least one per linear layer 64 wide or more (MKL's path: 0; the action

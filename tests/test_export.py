@@ -1,6 +1,5 @@
 """The exported step: torch.export programs of the encoder and the cached AR step, run by a torch-only runtime."""
 import json
-import re
 import subprocess
 import sys
 import zipfile
@@ -14,6 +13,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from cdp import CDPActor, CDPConfig, CausalDiffusionPolicy
 from cdp.cli import main
 from cdp.folders import FolderError
+from helpers import micro_gemm_kernels
 
 OBS, A = 5, 3
 
@@ -78,7 +78,7 @@ def test_exported_aot_packages_act_as_the_actor_in_a_fresh_process_without_cdp(t
     # Compiled as optimize_for_inference compiles: the C++ template's micro-kernels declared noexcept.
     with zipfile.ZipFile(tmp_path / "exported" / "ar_step.aoti.pt2") as package:
         sources = "".join(package.read(n).decode() for n in package.namelist() if n.endswith(".cpp"))
-    kernels = re.findall(r"inline void (\w+_micro_gemm\w*_kernel)\(.*?\)\s*(noexcept)?\s*\{", sources, re.S)
+    kernels = micro_gemm_kernels(sources)
     assert kernels and all(flag for _, flag in kernels), kernels
     # Three AR steps, a reset inside a chunk's queue (step 14), then two more.
     obs = torch.randn(22, 1, 2, OBS, generator=torch.Generator().manual_seed(3)) * 2

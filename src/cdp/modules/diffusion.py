@@ -250,15 +250,26 @@ def _micro_gemm_class():
     return CppMicroGemmFP32Vec if isinstance(getattr(CppMicroGemmFP32Vec, "TEMPLATE_KERNEL", None), str) else None
 
 
+@functools.lru_cache(maxsize=None)
+def _micro_gemm_texts(signature: str):
+    """(class, stock template, noexcept template), or None where the signature is not found exactly once.
+    Made once: ``sample`` enters :func:`cpp_gemm_template` at every AR step, where rebuilding took 14 us."""
+    gemm = _micro_gemm_class()
+    stock = gemm.TEMPLATE_KERNEL if gemm is not None else ""
+    if stock.count(signature) != 1:  # another torch's template
+        return None
+    return gemm, stock, stock.replace(signature, signature[:-1] + "noexcept {")
+
+
 @contextlib.contextmanager
 def _noexcept_micro_gemm():
     """Inside the block, Inductor writes its C++ micro-GEMM kernel ``noexcept`` (see :data:`_MICRO_GEMM_SIGNATURE`)."""
-    gemm = _micro_gemm_class()
-    stock = gemm.TEMPLATE_KERNEL if gemm is not None else ""
-    if stock.count(_MICRO_GEMM_SIGNATURE) != 1:  # another torch's template, or already patched (nested)
+    texts = _micro_gemm_texts(_MICRO_GEMM_SIGNATURE)
+    if texts is None or texts[0].TEMPLATE_KERNEL is not texts[1]:  # not found, or patched already (nested)
         yield
         return
-    gemm.TEMPLATE_KERNEL = stock.replace(_MICRO_GEMM_SIGNATURE, _MICRO_GEMM_SIGNATURE[:-1] + "noexcept {")
+    gemm, stock, patched = texts
+    gemm.TEMPLATE_KERNEL = patched
     try:
         yield
     finally:
