@@ -401,7 +401,11 @@ class DiffusionSampler(TensorDictModuleBase):
         on 2 cores, and made the step 5x slower whenever another process
         held a core (``benchmarks/results/deploy.md``). Torch's thread count
         is the process's: ``threads=None`` leaves it as it is, an ``int``
-        sets it. On a CPU the graph runs
+        sets it. The compiled graphs are valid at that count only: TorchRL's
+        ``ParallelEnv`` sets this process's count when it starts its workers
+        (cores minus workers, unless given ``num_threads``), and every graph
+        then compiles again, toward the recompile limit; start it first, or
+        give it ``num_threads=torch.get_num_threads()`` after this call. On a CPU the graph runs
         through Inductor's C++ wrapper (no Python between kernels). Each
         denoising step is one call of the compiled graph: all K steps in
         one graph gave 0-6 % more for 3-6x the compile time
