@@ -143,7 +143,8 @@ def test_optimized_samplers_match_eager_each_with_graphs_of_its_own_compiled_at_
         own = {B: steady_ar_step(other, B)()[0] for B in (2, 3)}
         with caplog.at_level(logging.INFO, logger="cdp.modules.diffusion"):
             other.optimize_for_inference(batch_sizes=(2,))
-        assert "compiling the denoising step for batch 2, history 8, 4 cached slots (2 graph(s))" in caplog.text
+        assert (f"compiling the denoising step for batch 2, history 8, 4 cached slots, {torch.get_num_threads()} "
+                "thread(s) (2 graph(s))") in caplog.text
         assert "compiled for batch 2 in" in caplog.text
         graphs = counters["stats"]["unique_graphs"]
         assert graphs == 4, "the second sampler ran eager: it shares the first one's recompile limit"
@@ -153,6 +154,20 @@ def test_optimized_samplers_match_eager_each_with_graphs_of_its_own_compiled_at_
         with pytest.warns(UserWarning, match="past Dynamo's recompile"):
             out, _ = steady_ar_step(other, 3)()
         torch.testing.assert_close(out, own[3], atol=1e-5, rtol=0)
+        # Dynamo guards on the thread count: a new count (a ParallelEnv's workers starting) compiles every shape
+        # again, which cdp says, and counts against the limit.
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(1 if threads > 1 else 2)
+            with pytest.warns(UserWarning) as record:
+                out, _ = steady_ar_step(other, 2)()
+        finally:
+            torch.set_num_threads(threads)
+        said = [str(w.message) for w in record]
+        assert any(f"thread count is {1 if threads > 1 else 2} now" in m and f"compiled at {threads}" in m
+                   for m in said), said
+        assert any("past Dynamo's recompile" in m for m in said), said
+        torch.testing.assert_close(out, own[2], atol=1e-5, rtol=0)
     # Frozen weights go stale in training: train() drops the compiled step, and sampling is eager again.
     sampler.train().eval()
     with torch.no_grad():

@@ -163,6 +163,8 @@ class CausalDiffusionPolicy(TensorDictSequential):
         warns that it runs eager. On a CPU torch's (process-wide) thread count
         is set to the fewest threads within 10 % of the fastest AR step,
         measured at this call (``threads=None`` keeps it, an int sets it);
+        a later change of it (a ``ParallelEnv`` starting its workers) compiles
+        every shape again, with a warning;
         float32 linear layers 64 wide or more run on Inductor's C++ GEMM
         template, bfloat16 ones on whichever of it and oneDNN autotuning
         finds faster. ``dtype="auto"`` compiles float32 and, where the CPU or

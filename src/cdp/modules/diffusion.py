@@ -404,8 +404,9 @@ class DiffusionSampler(TensorDictModuleBase):
         sets it. The compiled graphs are valid at that count only: TorchRL's
         ``ParallelEnv`` sets this process's count when it starts its workers
         (cores minus workers, unless given ``num_threads``), and every graph
-        then compiles again, toward the recompile limit; start it first, or
-        give it ``num_threads=torch.get_num_threads()`` after this call. On a CPU the graph runs
+        then compiles again, toward the recompile limit (a warning says so at
+        the first call at a new count); start it first, or give it
+        ``num_threads=torch.get_num_threads()`` after this call. On a CPU the graph runs
         through Inductor's C++ wrapper (no Python between kernels). Each
         denoising step is one call of the compiled graph: all K steps in
         one graph gave 0-6 % more for 3-6x the compile time
@@ -491,11 +492,12 @@ class DiffusionSampler(TensorDictModuleBase):
         self._compiled = (compiled, settings)  # not a submodule: the state dict stays as it was
         self._autocast_dtype = dtype if autocast else None
         self._graphs = {}  # shape of a sample call -> the graphs it needs (Dynamo keeps them per code object)
+        self._threads = torch.get_num_threads()  # Dynamo guards on it: the graphs below are valid at this count
         for batch in batch_sizes:  # the path CDPActor takes by default: cached when the cache is exact
             steady_ar_step(self, batch, use_cache=self.transformer.cache_exact, n_tokens=n_tokens)()
         return self
 
-    _OPTIMISED = ("_compiled", "_inductor", "_autocast_dtype", "_graphs")  # what optimize_for_inference sets
+    _OPTIMISED = ("_compiled", "_inductor", "_autocast_dtype", "_graphs", "_threads")  # what optimize_for_inference sets
 
     def _optimize_either(self, batch_sizes, n_tokens: int, threads):
         """``optimize_for_inference(dtype="auto")``: float32, or bfloat16 where it is native and >= 10 % faster."""
@@ -532,20 +534,31 @@ class DiffusionSampler(TensorDictModuleBase):
         return self
 
     def _note_shape(self, key, graphs: int):
-        """Account for a compiled call's shape: the first of each is logged and timed, one past the limit warned."""
+        """Account for a compiled call's shape: the first of each is logged and timed, one past the limit warned.
+
+        ``key`` is (batch, history, cached slots, torch threads): Dynamo guards on the process's thread count,
+        so each count the sampler is called at compiles all of its shapes again.
+        """
         if key in self._graphs:
             return None
+        threads = key[3]
+        if threads != self._threads and all(k[3] != threads for k in self._graphs):
+            warnings.warn(f"optimize_for_inference: torch's thread count is {threads} now, and this sampler was "
+                          f"compiled at {self._threads} (torch.set_num_threads since, e.g. by a TorchRL ParallelEnv "
+                          "starting its workers): every shape compiles again at this count, toward the recompile "
+                          "limit; call optimize_for_inference after starting it, or give it num_threads",
+                          stacklevel=3)
         limit = torch._dynamo.config.recompile_limit
         used = sum(self._graphs.values())
         self._graphs[key] = graphs
         if used + graphs > limit:
-            warnings.warn(f"optimize_for_inference: the sampling shape {key} (batch, history, cached slots) needs "
-                          f"{graphs} more graph(s), past Dynamo's recompile limit of {limit} for this sampler "
+            warnings.warn(f"optimize_for_inference: the sampling shape {key} (batch, history, cached slots, threads) "
+                          f"needs {graphs} more graph(s), past Dynamo's recompile limit of {limit} for this sampler "
                           f"({used} used), so some or all of its steps run eager; call optimize_for_inference "
                           "again for the shapes you use, or raise torch._dynamo.config.recompile_limit", stacklevel=3)
             return None
         log.info("optimize_for_inference: compiling the denoising step for batch %d, history %d, %s cached "
-                 "slots (%d graph(s))", key[0], key[1], key[2], graphs)
+                 "slots, %d thread(s) (%d graph(s))", *key, graphs)
         return time.perf_counter()
 
     def train(self, mode: bool = True):
@@ -608,8 +621,8 @@ class DiffusionSampler(TensorDictModuleBase):
         denoise, settings = (self._denoise, contextlib.nullcontext) if self._compiled is None else self._compiled
         started = None
         if self._compiled is not None:  # a cached step with new history slots runs two graphs: the first, the rest
-            started = self._note_shape((B, L, None if past_kv is None else past_kv.shape[-2]),
-                                       1 if past_kv is None or n_new == 0 else 2)
+            started = self._note_shape((B, L, None if past_kv is None else past_kv.shape[-2],
+                                        torch.get_num_threads()), 1 if past_kv is None or n_new == 0 else 2)
         net = self.transformer
         timesteps = self.schedule.timesteps
         a_t = self.schedule.alphas_cumprod[timesteps]
