@@ -17,6 +17,7 @@ Writes results/deploy.md and deploy.png (``_quick`` with ``--quick``). Output fo
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -28,6 +29,8 @@ from pathlib import Path
 import torch
 
 from _common import cpu_isa, cpu_name, header, write
+
+from cdp.modules import busy_core
 
 OUT = Path(__file__).resolve().parent / "outputs" / "deploy"
 
@@ -81,17 +84,12 @@ def percentile(values, q):
 
 
 def run_robot(folder, hz, steps, threads, aot, load: bool) -> dict:
-    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load else None
-    try:
+    with busy_core() if load else contextlib.nullcontext():
         out = OUT / f"robot_{threads}_{int(load)}_{int(aot)}.json"
         env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
         subprocess.run([sys.executable, "-c", ROBOT, str(folder), str(hz), str(steps), str(threads), "1" if aot else "0",
                         str(out)], check=True, env=env, timeout=3600)
         result = json.loads(out.read_text())
-    finally:
-        if busy is not None:
-            busy.kill()
-            busy.wait()
     n = result["n_valid"]
     ar = [t * 1e3 for i, t in enumerate(result["times"]) if i % n == 0]
     pop = [t * 1e3 for i, t in enumerate(result["times"]) if i % n]
@@ -111,19 +109,13 @@ def in_process(policy, ar_steps: int, load: bool = False) -> dict:
     shape = (1, policy.config.obs_frames, *policy.obs_shapes[key])
     n = policy.config.n_valid
     times = []
-    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load else None
-    try:
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            for t in range((ar_steps + 2) * n):  # the first two AR steps compile / allocate: not timed
-                td.update({key: torch.zeros(shape), "is_init": torch.tensor([[t == 0]])})
-                start = time.perf_counter()
-                td = actor(td)  # the new state is at the root, where the next call reads it
-                if t >= 2 * n and t % n == 0:
-                    times.append((time.perf_counter() - start) * 1e3)
-    finally:
-        if busy is not None:
-            busy.kill()
-            busy.wait()
+    with busy_core() if load else contextlib.nullcontext(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for t in range((ar_steps + 2) * n):  # the first two AR steps compile / allocate: not timed
+            td.update({key: torch.zeros(shape), "is_init": torch.tensor([[t == 0]])})
+            start = time.perf_counter()
+            td = actor(td)  # the new state is at the root, where the next call reads it
+            if t >= 2 * n and t % n == 0:
+                times.append((time.perf_counter() - start) * 1e3)
     return {"ar_p50": statistics.median(times), "ar_p99": percentile(times, 99), "ar_max": max(times)}
 
 

@@ -30,14 +30,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import statistics
-import subprocess
-import sys
 import time
 
 import torch
 import torch.nn.functional as F
 
 from _common import cpu_isa, header, write
+
+from cdp.modules import busy_core
 
 SHAPES = [(8, 256, 768), (16, 256, 768), (8, 256, 256), (8, 256, 1024), (8, 1024, 256)]  # rows, in, out
 
@@ -236,8 +236,7 @@ def main():
                 ref = F.linear(x.float(), w.float(), b.float())
                 for threads, load in conditions:
                     torch.set_num_threads(threads)
-                    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load else None
-                    try:
+                    with busy_core() if load else contextlib.nullcontext():
                         for name, fn in calls.items():
                             if isinstance(fn, str):
                                 rows.append((dtype, (rows_n, k, n), threads, load, name, None, fn))
@@ -249,10 +248,6 @@ def main():
                         key = (dtype, threads, load)
                         if key not in cube:
                             cube[key] = cube_gflops(dtype, rounds)
-                    finally:
-                        if busy is not None:
-                            busy.kill()
-                            busy.wait()
     torch.set_num_threads(2 if not args.quick else 1)
     lines = ["# The AR step's small GEMMs on each CPU backend\n", header("float32 / bfloat16"),
              f"- shapes: rows x in -> out of the official size's linear layers at batch 1 (8 targets; 16 rows in the "

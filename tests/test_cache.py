@@ -304,27 +304,51 @@ def test_optimize_for_inference_auto_is_float32_alone_without_native_bfloat16(mo
         sampler.optimize_for_inference("fast")
 
 
-def test_threads_are_chosen_by_measurement_fewest_within_ten_percent():
-    """choose_threads times the step at 1, 2, ... threads and takes the fewest within 10 % of the fastest;
+def test_threads_are_chosen_by_measurement_quiet_and_under_load_fewest_within_ten_percent():
+    """choose_threads times the step at 1, 2, ... threads, quiet and with a core busy, and takes the fewest
+    within 10 % of the fastest by the slower of the two;
     optimize_for_inference sets torch's thread count from it (or as asked) and leaves it with threads=None."""
     import time as _time
     from cdp.modules import choose_threads
     before = torch.get_num_threads()
 
-    def step_taking(ms_by_threads):
-        return lambda: _time.sleep(ms_by_threads[torch.get_num_threads()] / 1e3)
+    import contextlib
+
+    import cdp.modules.diffusion as diffusion
+    loaded = []  # set while choose_threads times under its busy core (a stand-in: sleeps feel no load)
+
+    @contextlib.contextmanager
+    def busy_core():
+        loaded.append(True)
+        yield
+        loaded.pop()
+
+    def step_taking(ms_by_threads, busy=None):
+        return lambda: _time.sleep((busy if loaded and busy else ms_by_threads)[torch.get_num_threads()] / 1e3)
 
     try:
-        assert choose_threads(step_taking({1: 20, 2: 19}), most=2) == 1, "a second thread within 10 %: one"
-        assert choose_threads(step_taking({1: 20, 2: 8}), most=2) == 2, "a second thread 2.5x faster: two"
-        assert choose_threads(step_taking({1: 20, 2: 8, 3: 30}), most=3) == 2  # candidates 1, 2, 3
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(diffusion, "busy_core", busy_core)
+            assert choose_threads(step_taking({1: 20, 2: 19}), most=2) == 1, "a second thread within 10 %: one"
+            assert choose_threads(step_taking({1: 20, 2: 8}), most=2) == 2, "a second thread 2.5x faster: two"
+            assert choose_threads(step_taking({1: 20, 2: 8, 3: 30}), most=3) == 2  # candidates 1, 2, 3
+            # Faster quiet, 5x slower with a core busy: the slower of the two ranks a count.
+            slow_loaded = step_taking({1: 20, 2: 12}, busy={1: 21, 2: 60})
+            assert choose_threads(slow_loaded, most=2) == 1
+            assert choose_threads(slow_loaded, most=2, load=False) == 2, "quiet only"
+            assert not loaded
         assert torch.get_num_threads() == before, "choose_threads leaves the count as it found it"
+        with diffusion.busy_core() as spinner:  # the real one: a process running, gone on exit
+            assert spinner.poll() is None
+        assert spinner.poll() is not None
         # The default ceiling is the usable cores, not the count a first call set: a second call can choose more.
-        import cdp.modules.diffusion as diffusion
         torch.set_num_threads(1)
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(diffusion, "usable_cores", lambda: 4)
+            mp.setattr(diffusion, "busy_core", busy_core)
             assert choose_threads(step_taking({1: 30, 2: 20, 4: 8})) == 4
+            mp.setattr(diffusion, "usable_cores", lambda: 1)
+            assert choose_threads(lambda: pytest.fail("one core: nothing to time")) == 1
         torch.set_num_threads(before)
         cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, cyclic_period=16,
                         num_inference_steps=2)

@@ -1,5 +1,5 @@
 """The building blocks of a Causal Diffusion Policy, each usable on its own."""
-from .diffusion import DiffusionSampler, NoiseSchedule, choose_threads, initial_noise, steady_ar_step
+from .diffusion import DiffusionSampler, NoiseSchedule, busy_core, choose_threads, initial_noise, steady_ar_step
 from .encoders import ImageEncoder, PointCloudEncoder, StateEncoder, frame_kind
 from .transformer import (
     CONDITIONING_KEYS,
@@ -26,5 +26,5 @@ __all__ = [
     "CausalTemporalAttention", "VisualActionCrossAttention", "FiLMConditioning", "ActionMLP", "CausalActionBlock",
     "CTAMask", "FullCausalMask", "cta_mask", "full_causal_mask", "CTA_KEYS", "CONDITIONING_KEYS", "MLP_KEYS",
     "MASK_KEYS", "Part", "run_module", "CausalActionTransformer", "Mish", "DiffusionSampler", "NoiseSchedule",
-    "choose_threads", "initial_noise", "steady_ar_step",
+    "busy_core", "choose_threads", "initial_noise", "steady_ar_step",
 ]

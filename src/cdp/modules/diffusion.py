@@ -17,6 +17,8 @@ import functools
 import logging
 import math
 import os
+import subprocess
+import sys
 import time
 import types
 import warnings
@@ -31,7 +33,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from .transformer import CausalActionTransformer
 
-__all__ = ["NoiseSchedule", "DiffusionSampler", "choose_threads", "initial_noise", "steady_ar_step"]
+__all__ = ["NoiseSchedule", "DiffusionSampler", "busy_core", "choose_threads", "initial_noise", "steady_ar_step"]
 
 log = logging.getLogger(__name__)
 
@@ -701,16 +703,46 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def choose_threads(run, tolerance: float = 0.1, rounds: int = 3, most: int | None = None) -> int:
+@contextlib.contextmanager
+def busy_core():
+    """Another process busy on one core while inside: the load a robot computer is never without.
+
+    A fresh interpreter spinning (no imports, started in ~20 ms), killed on exit.
+    :func:`choose_threads` times the step under it; cdp's latency benchmarks
+    use it for their "busy core" rows.
+
+    Example:
+        >>> with busy_core() as spinner:
+        ...     spinner.poll() is None
+        True
+    """
+    spinner = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdout.write('.'); sys.stdout.flush()\n"
+                                "while True: pass"], stdout=subprocess.PIPE, stdin=subprocess.DEVNULL)
+    try:
+        spinner.stdout.read(1)  # spinning from here on, not still starting
+        yield spinner
+    finally:
+        spinner.kill()
+        spinner.wait()
+        spinner.stdout.close()
+
+
+def choose_threads(run, tolerance: float = 0.1, rounds: int = 3, most: int | None = None,
+                   load: bool = True) -> int:
     """The fewest torch threads within ``tolerance`` of the fastest for ``run`` (a callable: one AR step).
 
     Times ``run`` at 1, 2, 4, ... up to ``most`` (default: the cores this process
     may run on, :func:`usable_cores`, so that a second call can choose more
     threads than the first one set) threads, in interleaved rounds (the best of two calls a round, median over
-    rounds), logs the timings and leaves torch's thread count as it found it.
-    Fewer threads win ties because a small GEMM split over threads waits for
-    the slowest of them: with another process on one core, two threads made
-    the AR step 5x slower, one thread 1.1x (``benchmarks/results/deploy.md``).
+    rounds), quiet and, with ``load``, with another process busy on one core
+    (:func:`busy_core`), and ranks each count by the slower of the two: a
+    robot computer is never idle, and a small GEMM split over more threads
+    than the free cores waits for the one that is not running (on 2 cores
+    with one busy, 2 threads made the AR step's p99 5-8x its quiet p50 and
+    1 thread 1.3-1.5x: ``benchmarks/results/deploy.md``).
+    Fewer threads win ties for the same reason. Logs the timings and leaves
+    torch's thread count as it found it. With one usable core there is
+    nothing to time: 1.
 
     Example:
         >>> import torch
@@ -719,26 +751,38 @@ def choose_threads(run, tolerance: float = 0.1, rounds: int = 3, most: int | Non
     """
     most = usable_cores() if most is None else most
     candidates = sorted({min(2 ** i, most) for i in range(most.bit_length() + 1)})
+    if candidates == [1]:
+        return 1
+    conditions = ("quiet", "busy core") if load else ("quiet",)
     before = torch.get_num_threads()
-    times = {n: [] for n in candidates}
+    times = {(n, c): [] for n in candidates for c in conditions}
+
+    def time_each(condition):
+        for n in candidates:
+            torch.set_num_threads(n)
+            run()  # a warm-up at this count (thread pools, caches)
+            best = math.inf
+            for _ in range(2):
+                start = time.perf_counter()
+                run()
+                best = min(best, time.perf_counter() - start)
+            times[n, condition].append(best)
+
     try:
-        for _ in range(rounds):
-            for n in candidates:
-                torch.set_num_threads(n)
-                run()  # a warm-up at this count (thread pools, caches)
-                best = math.inf
-                for _ in range(2):
-                    start = time.perf_counter()
-                    run()
-                    best = min(best, time.perf_counter() - start)
-                times[n].append(best)
+        for _ in range(rounds):  # both conditions in every round, so that a drifting machine moves them alike
+            time_each("quiet")
+            if load:
+                with busy_core():
+                    time_each("busy core")
     finally:
         torch.set_num_threads(before)
-    median = {n: sorted(t)[len(t) // 2] * 1e3 for n, t in times.items()}
-    fastest = min(median.values())
-    chosen = min(n for n, t in median.items() if t <= (1 + tolerance) * fastest)
-    log.info("optimize_for_inference: %d thread(s) chosen; AR step ms by threads: %s", chosen,
-             ", ".join(f"{n}: {t:.1f}" for n, t in median.items()))
+    median = {key: sorted(t)[len(t) // 2] * 1e3 for key, t in times.items()}
+    worst = {n: max(median[n, c] for c in conditions) for n in candidates}
+    fastest = min(worst.values())
+    chosen = min(n for n, t in worst.items() if t <= (1 + tolerance) * fastest)
+    log.info("optimize_for_inference: %d thread(s) chosen; AR step ms by threads (%s): %s", chosen,
+             " / ".join(conditions),
+             ", ".join(f"{n}: " + " / ".join(f"{median[n, c]:.1f}" for c in conditions) for n in candidates))
     return chosen
 
 
