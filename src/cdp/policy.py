@@ -162,7 +162,8 @@ class CausalDiffusionPolicy(TensorDictSequential):
         is logged with its time, and a shape past Dynamo's recompile limit
         warns that it runs eager. On a CPU torch's (process-wide) thread count
         is set to the fewest threads within 10 % of the fastest AR step,
-        measured at this call (``threads=None`` keeps it, an int sets it);
+        measured at this call, quiet and with another process busy on one
+        core, by the slower of the two (``threads=None`` keeps it, an int sets it);
         a later change of it (a ``ParallelEnv`` starting its workers) compiles
         every shape again, with a warning;
         float32 linear layers 64 wide or more run on Inductor's C++ GEMM

@@ -396,12 +396,14 @@ class DiffusionSampler(TensorDictModuleBase):
         logged and read back as :attr:`compute_dtype`. (Measured: bfloat16
         1.5x float32's speed on an AMX Xeon, 0.78-0.91x on a Zen 4 EPYC.)
         ``threads="auto"`` (the default, on a CPU) times the eager AR step at
-        1, 2, 4, ... up to ``torch.get_num_threads()`` threads, before
-        compiling (compiled kernels keep the thread count they were built
-        for), and calls ``torch.set_num_threads`` with the fewest threads
-        within 10 % of the fastest: at batch 1 a second thread bought 0-8 %
-        on 2 cores, and made the step 5x slower whenever another process
-        held a core (``benchmarks/results/deploy.md``). Torch's thread count
+        1, 2, 4, ... up to the usable cores' threads, quiet and with another
+        process busy on one core (:func:`choose_threads`; a few seconds),
+        before compiling (compiled kernels keep the thread count they were
+        built for), and calls ``torch.set_num_threads`` with the fewest
+        threads within 10 % of the fastest by the slower of the two: at
+        batch 1 on 2 cores a second thread bought 0-10 % quiet, and made the
+        step 3-8x slower whenever another process held a core
+        (``benchmarks/results/deploy.md``). Torch's thread count
         is the process's: ``threads=None`` leaves it as it is, an ``int``
         sets it. The compiled graphs are valid at that count only: TorchRL's
         ``ParallelEnv`` sets this process's count when it starts its workers
