@@ -336,6 +336,8 @@ def test_threads_are_chosen_by_measurement_quiet_and_under_load_fewest_within_te
             slow_loaded = step_taking({1: 20, 2: 12}, busy={1: 21, 2: 60})
             assert choose_threads(slow_loaded, most=2) == 1
             assert choose_threads(slow_loaded, most=2, load=False) == 2, "quiet only"
+            mp.setattr(diffusion, "busy_core", lambda: diffusion.subprocess.Popen(["/nonexistent/python"]))
+            assert choose_threads(slow_loaded, most=2) == 2, "no process to start: quiet only, not an error"
             assert not loaded
         assert torch.get_num_threads() == before, "choose_threads leaves the count as it found it"
         with diffusion.busy_core() as spinner:  # the real one: a process running, gone on exit

@@ -774,11 +774,17 @@ def choose_threads(run, tolerance: float = 0.1, rounds: int = 3, most: int | Non
         for _ in range(rounds):  # both conditions in every round, so that a drifting machine moves them alike
             time_each("quiet")
             if load:
-                with busy_core():
+                with contextlib.ExitStack() as stack:
+                    try:
+                        stack.enter_context(busy_core())
+                    except OSError as error:  # no interpreter to start (an embedded Python): quiet only
+                        log.warning("choose_threads: no busy process (%s); timing quiet only", error)
+                        conditions, load = ("quiet",), False
+                        continue
                     time_each("busy core")
     finally:
         torch.set_num_threads(before)
-    median = {key: sorted(t)[len(t) // 2] * 1e3 for key, t in times.items()}
+    median = {(n, c): sorted(times[n, c])[len(times[n, c]) // 2] * 1e3 for n in candidates for c in conditions}
     worst = {n: max(median[n, c] for c in conditions) for n in candidates}
     fastest = min(worst.values())
     chosen = min(n for n, t in worst.items() if t <= (1 + tolerance) * fastest)
