@@ -709,7 +709,7 @@ def usable_cores() -> int:
 def busy_core():
     """Another process busy on one core while inside: the load a robot computer is never without.
 
-    A fresh interpreter spinning (no imports, started in ~20 ms), killed on exit.
+    A fresh interpreter spinning (nothing imported; it starts in ~20 ms), killed on exit.
     :func:`choose_threads` times the step under it; cdp's latency benchmarks
     use it for their "busy core" rows.
 
@@ -741,7 +741,7 @@ def choose_threads(run, tolerance: float = 0.1, rounds: int = 3, most: int | Non
     robot computer is never idle, and a small GEMM split over more threads
     than the free cores waits for the one that is not running (on 2 cores
     with one busy, 2 threads made the AR step's p99 5-8x its quiet p50 and
-    1 thread 1.3-1.5x: ``benchmarks/results/deploy.md``).
+    1 thread 1.2-2.3x: ``benchmarks/results/deploy.md``).
     Fewer threads win ties for the same reason. Logs the timings and leaves
     torch's thread count as it found it. With one usable core there is
     nothing to time: 1.
