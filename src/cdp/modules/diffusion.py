@@ -413,8 +413,10 @@ class DiffusionSampler(TensorDictModuleBase):
         ``num_threads=torch.get_num_threads()`` after this call. On a CPU the graph runs
         through Inductor's C++ wrapper (no Python between kernels). Each
         denoising step is one call of the compiled graph: all K steps in
-        one graph gave 0-6 % more for 3-6x the compile time
-        (``benchmarks/results/one_graph.md``).
+        one graph gave 0-6 % more for 3-6x the compile time on an AMX Xeon,
+        and 19 % for 4.4x (394 s) on a Zen 4 with the noexcept kernel
+        (``benchmarks/results/one_graph.md``); :meth:`CausalDiffusionPolicy.export`
+        compiles that one graph.
 
         The first call of each new input shape compiles (tens of seconds to
         two minutes at the official size); every batch size is a shape of
@@ -468,7 +470,8 @@ class DiffusionSampler(TensorDictModuleBase):
                           "AVX-512 FP16), so its GEMMs are not autotuned: float32 (dtype=None) is faster here",
                           stacklevel=2)
         # On a CPU, Inductor's C++ wrapper calls the step's ~200 kernels from C++ instead of Python:
-        # 10-16 % off a cached AR step at the official size, for ~40 % more compile time (one_graph.md).
+        # 10-16 % off a cached AR step at the official size on a Xeon, for ~40 % more compile time; none on a
+        # Zen 4 with the noexcept kernel (one_graph.md).
         inductor = {"freezing": True, "cpp_wrapper": device == "cpu"}
         cpp_gemm = device == "cpu" and not low_precision  # float32: the template, untimed (_prefer_cpp_gemm)
         if device == "cpu" and not emulated:
