@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-from cdp.modules.diffusion import usable_cores
+from cdp.modules.diffusion import isa_caps, usable_cores
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -26,14 +26,18 @@ def cpu_name() -> str:
 
 
 def cpu_isa() -> str:
-    """The vector and matrix extensions that decide CPU speed: AMX, AVX-512 (with bf16), AVX2."""
+    """The vector and matrix extensions that decide CPU speed: AMX, AVX-512 (with bf16), AVX2; and, where the
+    environment caps torch's kernels below them (``ATEN_CPU_CAPABILITY`` and the like), the level they run at."""
     try:
         flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
     except (OSError, StopIteration):
         return "unknown"
     have = [name for flag, name in (("amx_tile", "AMX"), ("avx512f", "AVX-512"), ("avx512_bf16", "AVX-512 BF16"),
                                     ("avx2", "AVX2")) if flag in flags]
-    return " / ".join(have) or "no AVX2"
+    caps = isa_caps()
+    capped = (f"; kernels capped at {torch.backends.cpu.get_cpu_capability()} by "
+              f"{', '.join(f'{k}={v}' for k, v in caps.items())}") if caps else ""
+    return (" / ".join(have) or "no AVX2") + capped
 
 
 def set_threads(n: int) -> int:

@@ -1,5 +1,8 @@
 """The exact cache: cached and uncached sampling give the same actions over AR steps."""
 import copy
+import os
+import subprocess
+import sys
 import warnings
 
 import pytest
@@ -276,6 +279,49 @@ def test_float16_follows_the_cpus_float16_not_its_bfloat16(monkeypatch):
             warnings.simplefilter("always")
             DiffusionSampler(action_dim=3, config=cfg).optimize_for_inference(torch.float16, threads=None)
         assert any("no native float16" in str(w.message) for w in caught) == warned, [str(w.message) for w in caught]
+
+
+def test_native_bfloat16_follows_the_kernels_caps(monkeypatch):
+    """An AVX-512 BF16 CPU whose kernels are capped below it (``ATEN_CPU_CAPABILITY=avx2``, or oneDNN's
+    ``ONEDNN_MAX_CPU_ISA`` below AVX512_CORE_BF16) runs bfloat16 as an AVX2-only CPU does, emulated, and
+    ``optimize_for_inference`` says why; AVX-NE-CONVERT counts at AVX2. In a fresh process torch reports the
+    environment's cap, which ``_native_bf16`` reads."""
+    from cdp.modules import diffusion
+
+    def native(capability, onednn=None, units=(True, False)):
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
+        monkeypatch.setattr(diffusion, "_bf16_units", lambda: units)
+        if onednn is None:
+            monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+        else:
+            monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", onednn)
+        return diffusion._native_bf16.__wrapped__()
+
+    assert native("AVX512") and native("AVX512", "avx512_core_amx") and native("AVX512", "ALL")
+    assert native("AVX512", "A_LEVEL_NOT_KNOWN_YET")  # not taken for a cap
+    assert not native("AVX2") and not native("DEFAULT") and not native("AVX512", "AVX512_CORE_VNNI")
+    assert not native("AVX512", units=(False, False))
+    assert native("AVX2", units=(False, True)) and not native("AVX2", "AVX2_VNNI", units=(False, True))
+
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, cyclic_period=16,
+                    num_inference_steps=2)
+    monkeypatch.setattr(diffusion, "_native_bf16", lambda: False)
+    monkeypatch.setenv("ATEN_CPU_CAPABILITY", "avx2")
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    monkeypatch.delenv("MKL_ENABLE_INSTRUCTIONS", raising=False)
+    for units, why in (((True, False), "this CPU has native bfloat16 but this process's kernels are capped below "
+                        "it (ATEN_CPU_CAPABILITY=avx2)"), ((False, False), "this CPU has no native bfloat16 (no ")):
+        monkeypatch.setattr(diffusion, "_bf16_units", lambda: units)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")  # no batch sizes: nothing compiles at the call
+            DiffusionSampler(action_dim=3, config=cfg).optimize_for_inference(torch.bfloat16, threads=None)
+        assert any(why in str(w.message) for w in caught), [str(w.message) for w in caught]
+
+    code = ("import torch; from cdp.modules.diffusion import _native_bf16; "
+            "print(torch.backends.cpu.get_cpu_capability(), _native_bf16())")
+    env = {**os.environ, "ATEN_CPU_CAPABILITY": "default"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["DEFAULT", "False"], out
 
 
 def test_optimize_for_inference_auto_is_float32_alone_without_native_bfloat16(monkeypatch, caplog):

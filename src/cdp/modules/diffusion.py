@@ -145,23 +145,77 @@ def _cpu_has(torch_checks: tuple, flag: str) -> bool | None:
         return None
 
 
+# What a process's kernels may use can be set below what its CPU has: ``ATEN_CPU_CAPABILITY`` caps ATen's and
+# Inductor's vector code (``torch.backends.cpu.get_cpu_capability()`` reports the result),
+# ``ONEDNN_MAX_CPU_ISA`` oneDNN's, ``MKL_ENABLE_INSTRUCTIONS`` MKL's. With all three at AVX2 an AVX-512 CPU
+# runs the kernels of an AVX2-only one (benchmarks/results/official_zen4_avx2.md); its bfloat16 is then
+# emulated, whatever the CPU's flags say. oneDNN's levels, lowest first (its aliases at their rank):
+_ONEDNN_ISAS = ("SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE", "AVX512_CORE_VNNI",
+                "AVX512_CORE_BF16", "AVX10_1_512", "AVX10_1_512_AMX", "AVX10_1_512_AMX_FP16")
+_ONEDNN_ALIASES = {"AVX512_CORE_FP16": "AVX10_1_512", "AVX512_CORE_AMX": "AVX10_1_512_AMX",
+                   "AVX512_CORE_AMX_FP16": "AVX10_1_512_AMX_FP16"}
+ISA_CAPS = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS")
+
+
+def isa_caps() -> dict:
+    """The environment variables set in this process that cap torch's CPU kernels below the CPU's ISA."""
+    return {name: os.environ[name] for name in ISA_CAPS if os.environ.get(name)}
+
+
+def _kernels_reach(aten: str, onednn: str) -> bool:
+    """Whether this process's kernels may use ISA level ``aten`` (ATen's name: "AVX2", "AVX512") and oneDNN's
+    ``onednn``; an unknown cap is taken as no cap."""
+    capability = getattr(torch.backends.cpu, "get_cpu_capability", lambda: None)()
+    levels = ("DEFAULT", "AVX2", "AVX512")
+    if capability in levels and levels.index(capability) < levels.index(aten):
+        return False
+    cap = os.environ.get("ONEDNN_MAX_CPU_ISA", "ALL").upper()
+    cap = _ONEDNN_ALIASES.get(cap, cap)
+    return cap not in _ONEDNN_ISAS or _ONEDNN_ISAS.index(cap) >= _ONEDNN_ISAS.index(onednn)
+
+
 @functools.lru_cache(maxsize=None)  # the CPU does not change; /proc/cpuinfo is read once
+def _bf16_units() -> tuple:
+    """Whether the CPU has AVX-512 BF16 or AMX, and whether AVX-NE-CONVERT (None: cannot tell)."""
+    return (_cpu_has(("_is_avx512_bf16_supported", "_is_amx_tile_supported"), "avx512_bf16"),
+            _cpu_has((), "avx_ne_convert"))
+
+
+@functools.lru_cache(maxsize=None)
+def _fp16_units() -> bool | None:
+    """Whether the CPU has AMX-FP16 or AVX-512 FP16 (Sapphire Rapids and later; None: cannot tell)."""
+    return _cpu_has(("_is_amx_fp16_supported",), "avx512_fp16")
+
+
+@functools.lru_cache(maxsize=None)  # a process's caps are read by torch once, when it starts
 def _native_bf16() -> bool:
-    """Whether the CPU computes bfloat16 natively: AVX-512 BF16, AMX or AVX-NE-CONVERT. (oneDNN's own check,
+    """Whether the CPU computes bfloat16 natively, and this process's kernels may use it: AVX-512 BF16 or AMX
+    (at ATen's AVX512 level), or AVX-NE-CONVERT (at AVX2). (oneDNN's own check,
     ``torch.ops.mkldnn._is_mkldnn_bf16_supported``, says yes for any AVX-512 CPU, where bfloat16 is emulated.)"""
-    found = _cpu_has(("_is_avx512_bf16_supported", "_is_amx_tile_supported"), "avx_ne_convert")
-    if found is None:  # what oneDNN says, or unknown (do not warn)
+    avx512, ne_convert = _bf16_units()
+    if avx512 is None and ne_convert is None:  # what oneDNN says, or unknown (do not warn)
         check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
         return bool(check()) if check is not None else True
-    return found
+    return bool(avx512 and _kernels_reach("AVX512", "AVX512_CORE_BF16")
+                or ne_convert and _kernels_reach("AVX2", "AVX2_VNNI_2"))
 
 
 @functools.lru_cache(maxsize=None)
 def _native_fp16() -> bool:
-    """Whether the CPU computes float16 natively: AMX-FP16 or AVX-512 FP16 (Sapphire Rapids and later); AVX-512
-    BF16 alone (Zen 4, Cooper Lake) converts float16 but multiplies it in float32."""
-    found = _cpu_has(("_is_amx_fp16_supported",), "avx512_fp16")
-    return True if found is None else found  # unknown: do not warn
+    """Whether the CPU computes float16 natively, and this process's kernels may use it: AMX-FP16 or AVX-512
+    FP16; AVX-512 BF16 alone (Zen 4, Cooper Lake) converts float16 but multiplies it in float32."""
+    found = _fp16_units()
+    return True if found is None else found and _kernels_reach("AVX512", "AVX10_1_512")  # unknown: do not warn
+
+
+def _no_native(dtype: str, units: str, on_cpu: bool) -> str:
+    """For a warning: why ``dtype`` is emulated here: the CPU lacks ``units`` (``on_cpu`` False), or this
+    process's kernels are capped below them."""
+    caps = isa_caps()
+    if on_cpu and caps:
+        return (f"this CPU has native {dtype} but this process's kernels are capped below it "
+                f"({', '.join(f'{k}={v}' for k, v in caps.items())}): its {dtype} is emulated")
+    return f"this CPU has no native {dtype} (no {units})"
 
 
 # Set while an optimised float32 step compiles on a CPU: its GEMMs then take Inductor's C++ template.
@@ -461,14 +515,14 @@ class DiffusionSampler(TensorDictModuleBase):
         emulated = device == "cpu" and low_precision and not (_native_bf16() if low == torch.bfloat16
                                                               else _native_fp16())
         if emulated and dtype == torch.bfloat16:
-            warnings.warn("optimize_for_inference(torch.bfloat16): this CPU has no native bfloat16 (no AVX-512 BF16, "
-                          "AMX or AVX-NE-CONVERT), where bfloat16 GEMMs ran 1.5-10x slower than float32's "
-                          "(benchmarks/results/gemm_backends.md), so they are not autotuned: float32 (dtype=None) "
-                          "is faster here", stacklevel=2)
+            why = _no_native("bfloat16", "AVX-512 BF16, AMX or AVX-NE-CONVERT", any(_bf16_units()))
+            warnings.warn(f"optimize_for_inference(torch.bfloat16): {why}, where bfloat16 GEMMs ran 1.5-10x slower "
+                          "than float32's (benchmarks/results/gemm_backends.md), so they are not autotuned: float32 "
+                          "(dtype=None) is faster here", stacklevel=2)
         elif emulated and dtype == torch.float16:
-            warnings.warn("optimize_for_inference(torch.float16): this CPU has no native float16 (no AMX-FP16 or "
-                          "AVX-512 FP16), so its GEMMs are not autotuned: float32 (dtype=None) is faster here",
-                          stacklevel=2)
+            why = _no_native("float16", "AMX-FP16 or AVX-512 FP16", bool(_fp16_units()))
+            warnings.warn(f"optimize_for_inference(torch.float16): {why}, "
+                          "so its GEMMs are not autotuned: float32 (dtype=None) is faster here", stacklevel=2)
         # On a CPU, Inductor's C++ wrapper calls the step's ~200 kernels from C++ instead of Python:
         # 10-16 % off a cached AR step at the official size on a Xeon, for ~40 % more compile time; none on a
         # Zen 4 with the noexcept kernel (one_graph.md).
