@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from cdp.modules.diffusion import isa_caps, usable_cores
 
@@ -38,6 +39,22 @@ def cpu_isa() -> str:
     capped = (f"; kernels capped at {torch.backends.cpu.get_cpu_capability()} by "
               f"{', '.join(f'{k}={v}' for k, v in caps.items())}") if caps else ""
     return (" / ".join(have) or "no AVX2") + capped
+
+
+def _cpu_attention_flops(query, key, value, *args, out_val=None, **kwargs) -> int:
+    return sdpa_flop_count(query, key, value)  # QK^T and the weighted sum of V: 4 B H T_q S d
+
+
+# torch.utils.flop_counter counts CUDA's fused attention but not the CPU's (what scaled_dot_product_attention
+# dispatches to here, with a mask, in float32 and bfloat16).
+CPU_ATTENTION = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_attention_flops}
+
+
+def step_flops(fn, attention: bool = True) -> int:
+    """The FLOPs of one call of ``fn`` (eager): its matmuls, and, where ``attention``, its CPU attention."""
+    with FlopCounterMode(display=False, custom_mapping=CPU_ATTENTION if attention else {}) as counter:
+        fn()
+    return counter.get_total_flops()
 
 
 def set_threads(n: int) -> int:

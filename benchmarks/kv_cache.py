@@ -12,8 +12,8 @@ import argparse
 
 import torch
 
-from _common import (RESULTS, cpu_isa, fmt, header, interleaved, optimize, positive_int, set_threads, summary,
-                     write)
+from _common import (RESULTS, cpu_isa, fmt, header, interleaved, optimize, positive_int, set_threads, step_flops,
+                     summary, write)
 from cdp import CDPConfig
 from cdp.modules import DiffusionSampler, steady_ar_step
 
@@ -32,6 +32,17 @@ def steps(cfg, B, optimized=False, dtype=torch.float32):
     if optimized:
         optimize(sampler, None if dtype == torch.float32 else dtype)
     return steady_ar_step(sampler, B, True), steady_ar_step(sampler, B, False)
+
+
+def flop_growth(cfgs: dict, B: int) -> dict:
+    """L -> the cached AR step's FLOPs (matmuls and attention) over the shortest history's: the growth if every
+    FLOP took the same time. Counted on the eager step (an optimised one computes the same)."""
+    counts = {}
+    for L, cfg in cfgs.items():
+        torch.manual_seed(0)
+        counts[L] = step_flops(steady_ar_step(DiffusionSampler(action_dim=4, config=cfg).eval(), B, True))
+    first = counts[min(counts)]
+    return {L: n / first for L, n in counts.items()}
 
 
 def timed(group: dict, rounds: int) -> dict:
@@ -64,13 +75,14 @@ def main():
             name = "default" + (", optimize_for_inference" if optimized else "")
             print(f"{name}, batch {B}: compiling and timing {len(histories)} histories", flush=True)
             times = timed({L: steps(cfg, B, optimized) for L, cfg in cfgs.items()}, rounds)
+            flop = flop_growth(cfgs, B)
             base = times[histories[0]][0]
             for L, (cached, uncached) in times.items():
                 grows = summary([c / b for c, b in zip(cached, base)])  # in-round ratios
-                rows.append((name, B, L, 10, summary(cached), grows, summary(uncached), predicted(cfgs[L])))
+                rows.append((name, B, L, 10, summary(cached), grows, flop[L], summary(uncached), predicted(cfgs[L])))
                 curves.setdefault(f"batch {B}" + (", optimised" if optimized else ""), []).append(
-                    (L, summary(cached)[0], summary(uncached)[0], grows[0]))
-            growth[f"batch {B}" + (", optimised" if optimized else "")] = rows[-1][5]
+                    (L, summary(cached)[0], summary(uncached)[0], grows[0], flop[L]))
+            growth[f"batch {B}" + (", optimised" if optimized else "")] = (rows[-1][5], rows[-1][6])
     # --quick leaves out the compiled steps (a minute of compiling on CI's CPUs; tests/test_cache.py checks them).
     settings = ((False, torch.float32),) + (() if args.quick else ((True, torch.float32), (True, torch.bfloat16)))
     official, group = [], {}
@@ -86,7 +98,7 @@ def main():
     times = timed(group, rounds)
     for name, K, pred in official:
         cached, uncached = times[name, K]
-        rows.append((name, 1, 32, K, summary(cached), None, summary(uncached), pred))
+        rows.append((name, 1, 32, K, summary(cached), None, None, summary(uncached), pred))
     lines = ["# KV cache: latency of one AR step\n", header(),
              f"- model: width {size['d_model']}, {size['n_layers']} layer(s), 4 heads; chunk 8; M = 8 valid + 4 redundant targets (official size: "
              "history 32, 8 targets); `optimize_for_inference` = the sampler's compiled denoising step with "
@@ -97,15 +109,20 @@ def main():
              f"- ms: median (min-max) of {rounds} interleaved rounds, about 1 s a step a round: each setting's "
              "steps (every history, cached and uncached) take turns in each round, the order rotating; growth = "
              "the cached step over the same setting's at L 8 in the same round, median (min-max) over rounds "
-             "(issue 37's goal: <= 1.1x at L 256, batch 1 and 16)\n",
-             "| setting | batch | history L | DDIM steps | cached ms | cached growth from L 8 | uncached ms | "
-             "speed-up | predicted |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for name, B, L, K, c, grows, u, pred in rows:
+             "(issue 37's goal: <= 1.1x at L 256, batch 1 and 16); FLOP growth = the cached step's FLOPs over L 8's, "
+             "its attention's (QK^T and the weighted sum of V, 4 x batch x heads x queries x keys x head width "
+             "a layer and denoising step) counted with its matmuls: the growth if every FLOP took the same time\n",
+             "| setting | batch | history L | DDIM steps | cached ms | cached growth from L 8 | FLOP growth | "
+             "uncached ms | speed-up | predicted |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, B, L, K, c, grows, flop, u, pred in rows:
         g = "" if grows is None else f"{grows[0]:.2f}x ({grows[1]:.2f}-{grows[2]:.2f})"
-        lines.append(f"| {name} | {B} | {L} | {K} | {fmt(c)} | {g} | {fmt(u)} | {u[0] / c[0]:.2f}x | {pred:.2f}x |")
+        f = "" if flop is None else f"{flop:.3f}x"
+        lines.append(f"| {name} | {B} | {L} | {K} | {fmt(c)} | {g} | {f} | {fmt(u)} | {u[0] / c[0]:.2f}x | "
+                     f"{pred:.2f}x |")
     lines.append(f"\ncached growth from L {histories[0]} to L {histories[-1]}: "
-                 + ", ".join(f"{k} {v[0]:.2f}x ({v[1]:.2f}-{v[2]:.2f} over rounds)" for k, v in growth.items()))
+                 + ", ".join(f"{k} {v[0]:.2f}x ({v[1]:.2f}-{v[2]:.2f} over rounds; FLOPs {flop:.3f}x)"
+                             for k, (v, flop) in growth.items()))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,7 +134,8 @@ def main():
         axes[0].plot(Ls, [p[1] for p in pts], "o-", label=f"cached, {name}")
         axes[0].plot(Ls, [p[2] for p in pts], "s--", label=f"uncached, {name}")
         axes[1].plot(Ls, [p[2] / p[1] for p in pts], "o-", label=f"measured, {name}")
-        axes[2].plot(Ls, [p[3] for p in pts], "o-", label=name)
+        line, = axes[2].plot(Ls, [p[3] for p in pts], "o-", label=name)
+        axes[2].plot(Ls, [p[4] for p in pts], ":", color=line.get_color(), label=f"FLOPs, {name}")
     Ls = [p[0] for p in curves["batch 1"]]
     axes[1].plot(Ls, [10 * (L + 12) / (10 * 12 + 8) for L in Ls], "k:", label="token count")
     official_ref = {8: 1.25, 16: 1.51, 32: 1.83, 64: 2.47, 128: 3.56}

@@ -43,9 +43,8 @@ from pathlib import Path
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils.flop_counter import FlopCounterMode
 
-from _common import header, interleaved, optimize, save_fig, summary, write
+from _common import header, interleaved, optimize, save_fig, step_flops, summary, write
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = dict(d_model=256, n_layers=8, n_heads=4)
@@ -190,12 +189,6 @@ def mkl_floor_ms(fn, cold_mb: int = 64) -> float:
     return total * 1e3
 
 
-def flops(fn) -> int:
-    with FlopCounterMode(display=False) as counter:
-        fn()
-    return counter.get_total_flops()
-
-
 def cube_gflops(rounds: int = 5) -> float:
     a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
     for _ in range(3):
@@ -263,7 +256,7 @@ def main():
             fns = {"official": official, "ours eager": our_step(cdp, L, False)}
             if ref is not None:
                 fns[f"ref {args.ref} eager"] = our_step(ref, L, False)
-            work = {name: flops(fn) for name, fn in fns.items()}
+            work = {name: step_flops(fn, attention=False) for name, fn in fns.items()}  # the GEMM bound's
             weights = {name: fn.weight_bytes for name, fn in fns.items()}  # float32: 4 bytes a parameter
             floor = {name: mkl_floor_ms(fn) for name, fn in fns.items()}
             cube, gbps = cube_gflops(), read_gbps()

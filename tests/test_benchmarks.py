@@ -19,6 +19,42 @@ def test_benchmark_script_runs(script):
     assert (BENCH / "results" / f"{script}_quick.png").stat().st_size > 1000
 
 
+def test_step_flops_counts_the_cpu_attention_torchs_counter_leaves_out(monkeypatch):
+    """A masked attention on the CPU is 4 x batch x heads x queries x keys x head width FLOPs (QK^T and the
+    weighted sum of V), where torch's own counter says 0; and a cached AR step's count grows with the history
+    by exactly its attention's when the matmuls stay the same (kv_cache.md's FLOP growth)."""
+    import torch
+    import torch.nn.functional as F
+
+    from cdp import CDPConfig
+    from cdp.modules import DiffusionSampler, steady_ar_step
+
+    monkeypatch.syspath_prepend(str(BENCH))
+    from _common import step_flops
+
+    B, H, T, S, d = 2, 4, 5, 13, 8
+    q, k, v = torch.randn(B, H, T, d), torch.randn(B, H, S, d), torch.randn(B, H, S, d)
+    mask = torch.rand(B, 1, T, S) > 0.3
+    mask[..., 0] = True
+    for dtype in (torch.float32, torch.bfloat16):
+        run = lambda: F.scaled_dot_product_attention(q.to(dtype), k.to(dtype), v.to(dtype), attn_mask=mask)
+        assert step_flops(run, attention=False) == 0
+        assert step_flops(run) == 4 * B * H * T * S * d
+
+    counts = {}
+    for L in (8, 16):
+        cfg = CDPConfig(history=L, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, n_heads=4,
+                        cyclic_period=L + 8, num_inference_steps=3)
+        run = steady_ar_step(DiffusionSampler(action_dim=3, config=cfg).eval(), 1, True)
+        counts[L] = step_flops(run), step_flops(run, attention=False)
+    assert counts[8][1] == counts[16][1]  # the matmuls do not see the history: its K/V are cached
+    # 8 more keys for every query of each layer's attention at each denoising step: 4 x 8 x 8 (width 32) FLOPs a
+    # query; the first denoising step's queries are the 4 uncached history actions and the 6 targets, each
+    # later one's the 6 targets
+    queries = (4 + 6) + 2 * 6
+    assert counts[16][0] - counts[8][0] == 2 * queries * 4 * 8 * 32 > 0
+
+
 def test_official_comparison_names_the_folder_it_cannot_use(tmp_path):
     """official.py imports the official code from a folder given by the user (none ships here): a wrong one
     is refused with its path and what should be there, before any timing."""
