@@ -40,12 +40,14 @@ def test_collect_train_checkpoint_eval_through_the_cli(reach_data, tmp_path, cap
     assert CausalDiffusionPolicy.load(tmp_path / "dp" / "checkpoint.pt").config.history == 0
 
 
-def test_eval_optimize_runs_the_same_policy_and_records_it(reach_data, tmp_path, capsys):
+def test_eval_optimize_runs_the_same_policy_and_records_it(reach_data, tmp_path, capsys, monkeypatch):
     run = tmp_path / "run"
     assert cli(["train", "--data", str(reach_data), "--out", str(run), "--steps", "3", "--eval-episodes", "0",
                 "--quiet", "--set", *TINY]) == 0
     reports = {}
     for name, extra in (("eager", []), ("compiled", ["--optimize", "float32"])):
+        if name == "compiled":  # a cap on MKL's ISA is recorded (MKL, started by the training above, keeps its own)
+            monkeypatch.setenv("MKL_ENABLE_INSTRUCTIONS", "AVX2")
         # Two envs: a ParallelEnv pickles its env makers for the workers, which must not carry the compiled policy.
         assert cli(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--episodes", "2", "--max-steps", "15",
                     "--num-envs", "2", "--quiet", "--device", "cpu", "--json", str(tmp_path / f"{name}.json"),
@@ -53,6 +55,9 @@ def test_eval_optimize_runs_the_same_policy_and_records_it(reach_data, tmp_path,
         reports[name] = json.loads((tmp_path / f"{name}.json").read_text())
     assert reports["eager"]["ran"]["optimize"] is None and reports["compiled"]["ran"]["optimize"] == "float32"
     assert all(r["ran"]["device"] == "cpu" and r["ran"]["compute_dtype"] == "float32" for r in reports.values())
+    assert all(r["ran"]["cpu_kernels"] == torch.backends.cpu.get_cpu_capability() for r in reports.values())
+    assert reports["compiled"]["ran"]["kernel_caps"].get("MKL_ENABLE_INSTRUCTIONS") == "AVX2"
+    assert "MKL_ENABLE_INSTRUCTIONS" not in reports["eager"]["ran"]["kernel_caps"]
     assert "float32 compiled" in capsys.readouterr().out
     # Same seed, same weights: the compiled step differs only in rounding, so the episodes match.
     eager, compiled = reports["eager"]["results"][0], reports["compiled"]["results"][0]

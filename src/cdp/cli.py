@@ -596,9 +596,13 @@ def cmd_eval(args):
         # Compiled for the batch the collector steps (one row an env), so no episode waits on a compile.
         dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16, "auto": "auto"}[args.optimize]
         policy.optimize_for_inference(dtype, batch_sizes=(args.num_envs,))
-    # What the episodes really ran: the device, the step's dtype, compiled or eager, the threads.
+    # What the episodes really ran: the device, the step's dtype, compiled or eager, the threads, and the ISA
+    # level torch's CPU kernels ran at, with the environment's caps on it (ATEN_CPU_CAPABILITY and the like).
+    from .modules.diffusion import isa_caps
+
     ran = {"device": str(policy.device), "compute_dtype": str(policy.sampler.compute_dtype).removeprefix("torch."),
-           "optimize": args.optimize, "threads": torch.get_num_threads()}
+           "optimize": args.optimize, "threads": torch.get_num_threads(),
+           "cpu_kernels": torch.backends.cpu.get_cpu_capability(), "kernel_caps": isa_caps()}
     results = []
     for noise in args.noise:
         r = evaluate(policy, env_name, obs, episodes=args.episodes, max_steps=args.max_steps or run.get("eval_max_steps", 200),
@@ -615,8 +619,9 @@ def cmd_eval(args):
                 logger.log_scalar(f"eval/noise{noise:g}/{key}", float(r[key]), step=0)
         results.append(r)
     shown = " ".join(f"{k}={v}" for k, v in degrade.items()) or "none"
+    caps = "".join(f", {k}={v}" for k, v in ran["kernel_caps"].items())
     print(f"policy on {ran['device']}, {ran['compute_dtype']} {'compiled' if args.optimize else 'eager'}, "
-          f"{ran['threads']} thread(s)")
+          f"{ran['threads']} thread(s), {ran['cpu_kernels']} CPU kernels{caps}")
     print("| env | obs | noise | degradation | episodes | success | return | length |\n|---|---|---|---|---|---|---|---|")
     for r in results:
         print(f"| {r['env']} | {r['obs']} | {r['noise']} | {shown} | {r['episodes']} | {r['success_rate']:.0%} | "
