@@ -48,9 +48,9 @@ def test_step_flops_counts_the_cpu_attention_torchs_counter_leaves_out(monkeypat
         run = steady_ar_step(DiffusionSampler(action_dim=3, config=cfg).eval(), 1, True)
         counts[L] = step_flops(run), step_flops(run, attention=False)
     assert counts[8][1] == counts[16][1]  # the matmuls do not see the history: its K/V are cached
-    # 8 more keys for every query of each layer's attention at each denoising step: 4 x 8 x 8 (width 32) FLOPs a
-    # query; the first denoising step's queries are the 4 uncached history actions and the 6 targets, each
-    # later one's the 6 targets
+    # 8 more keys for every query at each denoising step: 4 x 8 keys x 32 (heads x head width) FLOPs a query in
+    # each of the 2 layers; the first step's queries are the 4 uncached history actions and the 6 targets,
+    # each later step's the 6 targets
     queries = (4 + 6) + 2 * 6
     assert counts[16][0] - counts[8][0] == 2 * queries * 4 * 8 * 32 > 0
 
