@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import importlib
 import statistics
 import subprocess
 import sys
@@ -145,6 +146,38 @@ def our_step(pkg, L: int, optimized: bool, mkl: bool = False, dtype=None, stock_
     return run
 
 
+def our_exported_step(pkg, L: int, folder: Path):
+    """Our AR step as ``policy.export(folder, aot=True)`` packages it for a robot computer: all K denoising steps
+    one AOTInductor graph (the in-process step is a graph a denoising step), loaded as ``cdp_runtime`` loads
+    it, called on the inputs of :func:`our_step`'s steady AR step (the chunk tokens cut to the newest chunk,
+    as the actor's state holds them); ``run.max_abs_diff`` is its targets' largest difference from the
+    eager sampler's on those inputs. Compiled at this thread count (the package's kernels keep it)."""
+    from torchrl.data import Bounded, Composite, Unbounded
+
+    cfg = pkg.CDPConfig(history=L, chunk=CHUNK, n_valid=TARGETS, n_redundant=0, cyclic_period=L + TARGETS,
+                        num_inference_steps=STEPS, dropout=0.0, **SIZE)
+    torch.manual_seed(0)
+    policy = pkg.CausalDiffusionPolicy.from_specs(Composite(observation=Unbounded(shape=(2, 39))),
+                                                  Bounded(-1, 1, shape=(4,)), cfg).eval()
+    started = time.perf_counter()
+    policy.export(folder, aot=True)
+    package = importlib.import_module(f"{pkg.__name__}.runtime").load_program(folder, "ar_step")
+    eager = pkg.modules.steady_ar_step(policy.sampler, 1, True)
+    x = eager.inputs
+    new_chunks = -(-cfg.n_valid // cfg.chunk)
+    inputs = (x["obs"], x["history"], x["mask"], x["chunk_obs"][:, -new_chunks:].contiguous(), x["step"],
+              x["noise"], x["past"])
+
+    def run():
+        with torch.no_grad():
+            return package(*inputs)
+
+    run.max_abs_diff = (run()[0] - eager()[0][:, :cfg.n_valid]).abs().max().item()
+    run.compile_s = time.perf_counter() - started
+    run.weight_bytes = sum(p.numel() * p.element_size() for p in policy.sampler.parameters())
+    return run
+
+
 class _GemmShapes(TorchDispatchMode):
     """Counts the (rows, in, out) of every matmul a call runs (addmm / mm: the linear layers)."""
 
@@ -232,6 +265,9 @@ def main():
     p.add_argument("--bf16", action="store_true",
                    help="also time ours optimised in bfloat16 where it is optimised (a CPU with native bfloat16: "
                         "AVX-512 BF16 or AMX; elsewhere optimize_for_inference warns that float32 is faster)")
+    p.add_argument("--exported", action="store_true",
+                   help="also time, at --optimized-at, the AR step as policy.export(aot=True) packages it (one "
+                        "AOTInductor graph for all denoising steps; 5-8 minutes of compiling a thread count)")
     p.add_argument("--rounds", type=int, default=6)
     p.add_argument("--name", default="official")
     args = p.parse_args()
@@ -249,6 +285,7 @@ def main():
     ours = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                           text=True).stdout.strip()
     results = []  # (threads, L, [(name, (med, lo, hi), official's (med, lo, hi) in the same rounds)], ...)
+    checks = []  # what the exported rows were checked against
     for threads in args.threads:
         torch.set_num_threads(threads)
         for L in args.histories:
@@ -267,6 +304,15 @@ def main():
                              "ours optimised, MKL": our_step(cdp, L, True, mkl=True)}
                 if args.bf16:
                     optimised["ours optimised, bf16"] = our_step(cdp, L, True, dtype=torch.bfloat16)
+                if args.exported:
+                    exported = our_exported_step(cdp, L, ROOT / "benchmarks" / "outputs" / "official_export")
+                    optimised["ours exported"] = exported
+                    checks.append(f"{threads} thread(s), L {L}: exported in {exported.compile_s:.0f} s, its targets "
+                                  f"{exported.max_abs_diff:.1e} from the eager sampler's")
+                    print(checks[-1], flush=True)
+                    if exported.max_abs_diff > 1e-5:  # the package must run the policy's step, or its row means nothing
+                        raise SystemExit(f"official.py: the exported package's targets are {exported.max_abs_diff:.1e} "
+                                         "from the eager sampler's (tolerance 1e-5)")
                 for d in (work, floor):
                     for name in optimised:
                         d[name] = d["ours eager"]
@@ -301,6 +347,9 @@ def main():
              "the kernels it ran before the template (MKL's packed GEMM), in the same rounds"
              + ("; 'ours optimised, bf16' is `optimize_for_inference(torch.bfloat16)` (its weight bound at 2 bytes a "
                 "weight; its GEMM bound and MKL floor are float32's)" if args.bf16 else "")
+             + ("; 'ours exported' is the AR step as `policy.export(aot=True)` packages it for deployment: all "
+                "10 denoising steps one AOTInductor graph (the in-process step calls a graph a denoising step), "
+                "loaded as `cdp_runtime` loads it, on the same inputs (its weights as float32's)" if args.exported else "")
              + "; goals (issue 37): optimised <= 0.3x official, eager <= 0.8x at every L, optimised within 3x of "
              "the GEMM bound\n",
              "| threads | L | step | ms | / official | GFLOP | GEMM bound ms | / GEMM bound | weights MB | "
@@ -319,6 +368,8 @@ def main():
         lines.append(f"\n{t} thread{'s' if t > 1 else ''}: 1024-cube float32 matmul "
                      f"{statistics.median([r[6] for r in mine]):.0f} GFLOP/s, read bandwidth "
                      f"{statistics.median([r[7] for r in mine]):.1f} GB/s")
+    if checks:
+        lines.append("\nExported packages: " + "; ".join(checks))
     lines.append(plot(results, args))
     write(args.name, "\n".join(lines) + "\n")
 
