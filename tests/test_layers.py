@@ -1,4 +1,5 @@
-"""The transformer's numerics helpers: the compiled Mish and the written-out attention of bfloat16 training."""
+"""The transformer's numerics helpers: the compiled Mish and the written-out attention of bfloat16 training
+and of compiled sampling."""
 import torch
 import torch.nn.functional as F
 
@@ -77,3 +78,26 @@ def test_bfloat16_training_attention_dropout_keeps_the_mean():
         draws = torch.stack([_attention(*leaves, dropout_p=0.5).float() for _ in range(400)])
     assert (draws[0] - clean).abs().max() > 0.1  # dropout acts
     torch.testing.assert_close(draws.mean(0), clean, atol=0.12, rtol=0)
+
+
+def test_compiled_sampling_writes_the_attention_out_and_matches_sdpa():
+    # In a compiled graph without grad on a CPU (the optimised and the exported AR step) the attention is
+    # written out, for Inductor to fuse; eager sampling and float32 training keep flash attention.
+    g = torch.Generator().manual_seed(3)
+    q, k, v = (torch.randn(2, 4, 8, 16, generator=g) for _ in range(3))
+    mask = torch.ones(2, 1, 8, 8, dtype=torch.bool).tril()
+    mask[0, :, 4:, :2] = False
+    few_k, few_v = torch.randn(2, 4, 3, 16, generator=g), torch.randn(2, 4, 3, 16, generator=g)
+
+    def both(q, k, v, mask, few_k, few_v):
+        return _attention(q, k, v, mask), _attention(q, few_k, few_v)
+
+    ref = (F.scaled_dot_product_attention(q, k, v, attn_mask=mask), F.scaled_dot_product_attention(q, few_k, few_v))
+    for grad in (False, True):
+        with torch.set_grad_enabled(grad):
+            explained = torch._dynamo.explain(both)(q, k, v, mask, few_k, few_v)
+            got = torch.compile(both, fullgraph=True)(q, k, v, mask, few_k, few_v)
+        code = "\n".join(gm.code for gm in explained.graphs)
+        assert ("scaled_dot_product_attention" in code) == grad, code
+        for y, r in zip(got, ref):
+            torch.testing.assert_close(y, r, atol=2e-6, rtol=2e-6)

@@ -294,8 +294,17 @@ def _attention(q, k, v, mask=None, dropout_p=0.0):
     official size, batch 64: 363 ms with flash attention in float32, 312 ms
     written out, 301 ms with VACA's few keys as broadcast products
     (``benchmarks/train_throughput.py`` has the profile).
+
+    Sampling in a compiled (or exported) graph on a CPU, it is written out
+    too: each flash-attention call is a kernel outside the graph with its own
+    buffers and a handful of tiny GEMMs, while written out Inductor fuses the
+    masking and the softmax with their neighbours and VACA's few keys into
+    broadcast products. The optimised AR step at the official size, history
+    32, ran 4-7 % faster (AVX2 and AVX-512 kernels, 1 and 2 threads, same
+    process); at history 256 alike (1.00x).
     """
-    if not (q.dtype == torch.bfloat16 and q.device.type == "cpu" and torch.is_grad_enabled()):
+    compiled_sampling = torch.compiler.is_compiling() and not torch.is_grad_enabled()
+    if not (q.device.type == "cpu" and (compiled_sampling or q.dtype == torch.bfloat16 and torch.is_grad_enabled())):
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout_p)
     q = q * q.shape[-1] ** -0.5
     few_keys = k.shape[2] <= 4 and torch.compiler.is_compiling()
