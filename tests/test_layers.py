@@ -4,7 +4,7 @@ import torch
 import torch.nn.functional as F
 
 from cdp.modules import Mish
-from cdp.modules.transformer import _attention, _mish_one_exp
+from cdp.modules.transformer import SMALL_SCORES, _attention, _mish_one_exp
 
 
 def test_one_exp_mish_equals_mish_with_gradients():
@@ -101,3 +101,9 @@ def test_compiled_sampling_writes_the_attention_out_and_matches_sdpa():
         assert ("scaled_dot_product_attention" in code) == grad, code
         for y, r in zip(got, ref):
             torch.testing.assert_close(y, r, atol=2e-6, rtol=2e-6)
+    # a large attention (batch 16 at a long history) keeps flash attention, which is faster there
+    big_q, big_k = torch.randn(8, 4, 16, 16, generator=g), torch.randn(8, 4, 40, 16, generator=g)
+    assert big_q.shape[0] * 4 * 16 * 40 > SMALL_SCORES >= 2 * 4 * 8 * 8
+    with torch.no_grad():
+        code = "\n".join(gm.code for gm in torch._dynamo.explain(_attention)(big_q, big_k, big_k).graphs)
+    assert "scaled_dot_product_attention" in code, code

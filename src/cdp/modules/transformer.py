@@ -284,6 +284,9 @@ class FullCausalMask(nn.Module):
         return full_causal_mask(history_mask, targets.shape[1], n_cached)      # (B, n_hist + M, L + M)
 
 
+SMALL_SCORES = 2 ** 14  # batch x heads x queries x keys: batch 1 at the official size, 8 targets to 512 keys
+
+
 def _attention(q, k, v, mask=None, dropout_p=0.0):
     """Scaled dot-product attention, (N, H, T, d) queries against (N, H, S, d) keys and values.
 
@@ -295,16 +298,20 @@ def _attention(q, k, v, mask=None, dropout_p=0.0):
     written out, 301 ms with VACA's few keys as broadcast products
     (``benchmarks/train_throughput.py`` has the profile).
 
-    Sampling in a compiled (or exported) graph on a CPU, it is written out
-    too: each flash-attention call is a kernel outside the graph with its own
-    buffers and a handful of tiny GEMMs, while written out Inductor fuses the
-    masking and the softmax with their neighbours and VACA's few keys into
-    broadcast products. The optimised AR step at the official size, history
-    32, ran 4-7 % faster (AVX2 and AVX-512 kernels, 1 and 2 threads, same
-    process); at history 256 alike (1.00x).
+    Sampling in a compiled (or exported) graph on a CPU, a small attention
+    (at most ``SMALL_SCORES`` scores) is written out too: each flash-attention
+    call is a kernel outside the graph with its own buffers and a handful of
+    tiny GEMMs, while written out Inductor fuses the masking and the softmax
+    with their neighbours, and VACA's few keys into broadcast products. At
+    the official size, batch 1, history 32, the optimised AR step ran 4-7 %
+    faster so (AVX2 and AVX-512 kernels, 1 and 2 threads, same process), at
+    history 256 alike; at batch 16, history 256, 1.11x slower, hence the bound.
     """
-    compiled_sampling = torch.compiler.is_compiling() and not torch.is_grad_enabled()
-    if not (q.device.type == "cpu" and (compiled_sampling or q.dtype == torch.bfloat16 and torch.is_grad_enabled())):
+    scores = q.shape[0] * q.shape[1] * q.shape[2] * k.shape[2]
+    written_out = q.device.type == "cpu" and (
+        q.dtype == torch.bfloat16 and torch.is_grad_enabled()                                  # training
+        or torch.compiler.is_compiling() and not torch.is_grad_enabled() and scores <= SMALL_SCORES)  # sampling
+    if not written_out:
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout_p)
     q = q * q.shape[-1] ** -0.5
     few_keys = k.shape[2] <= 4 and torch.compiler.is_compiling()
