@@ -150,3 +150,23 @@ def test_export_refuses_a_symlink_and_a_second_export_at_once(tmp_path):
         live.wait()
     policy.export(tmp_path / "exported")
     assert (tmp_path / "exported" / "export.json").exists() and not (tmp_path / ".exported.cdp-lock").exists()
+
+
+def test_exports_from_two_threads_at_once_both_finish(tmp_path):
+    import threading
+
+    policy, errors = make_policy(), []
+
+    def export(name):
+        try:
+            policy.export(tmp_path / name)
+        except Exception as e:  # noqa: BLE001  (reported below)
+            errors.append(f"{name}: {type(e).__name__}: {e}")
+
+    threads = [threading.Thread(target=export, args=(name,)) for name in ("a", "b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert all(json.loads((tmp_path / name / "export.json").read_text())["format"] for name in ("a", "b"))

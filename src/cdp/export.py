@@ -25,6 +25,7 @@ import logging
 import os
 import shutil
 import tempfile
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -39,6 +40,7 @@ from .folders import FolderError, fsync_dir, run_lock
 __all__ = ["export_policy"]
 
 log = logging.getLogger(__name__)
+_EXPORTING = threading.Lock()
 
 
 class _Encode(nn.Module):
@@ -121,47 +123,50 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
     if folder.exists() and not (folder / "export.json").exists() and any(folder.iterdir()):
         raise FolderError(f"export: {folder} holds files and is not a cdp export (no export.json); give a new "
                           "or an empty folder")
-    policy.eval()
-    actor = CDPActor(policy, use_cache=use_cache, cache_dtype=torch.float32)
-    cfg = policy.config
-    dev = policy.device
-    specs = actor.state_specs()
-    g = torch.Generator().manual_seed(0)
-    obs = [torch.randn(batch, cfg.obs_frames, *policy.obs_shapes[k], generator=g).to(dev) for k in policy.obs_keys]
-    state = {k: torch.zeros(batch, *spec.shape, dtype=spec.dtype, device=dev) for k, spec in specs.items()}
-    started = time.perf_counter()
-    with torch.no_grad(), _eager(policy.sampler):
-        encode = torch.export.export(_Encode(policy), tuple(obs))
-        tokens = encode.module()(*obs)
-        inputs = [tokens, state["action_history"], state["history_mask"], state["chunk_obs"],
-                  torch.zeros(batch, dtype=torch.long, device=dev),
-                  torch.zeros(batch, cfg.horizon, policy.action_dim, device=dev)]
-        if actor.use_cache:
-            inputs.append(state["kv_cache"])
-        ar_step = torch.export.export(_ARStep(policy, actor.use_cache), tuple(inputs))
-    log.info("export: traced the encoder and the AR step in %.1f s", time.perf_counter() - started)
-    meta = {
-        "format": runtime.FORMAT,
-        "batch": batch,
-        "obs_keys": [k if isinstance(k, str) else list(k) for k in policy.obs_keys],
-        "obs_shapes": [list(policy.obs_shapes[k]) for k in policy.obs_keys],
-        "obs_frames": cfg.obs_frames,
-        "action_dim": policy.action_dim,
-        "history": cfg.history,
-        "chunk": cfg.chunk,
-        "n_valid": cfg.n_valid,
-        "horizon": cfg.horizon,
-        "use_cache": actor.use_cache,
-        "state_dtype": "float32",
-        "state_shapes": {k: list(spec.shape) for k, spec in specs.items() if k != "step"},
-        "device": str(dev),
-        "torch": torch.__version__,
-    }
-    parent = folder.resolve().parent
-    parent.mkdir(parents=True, exist_ok=True)
-    with run_lock(folder, path=parent / f".{folder.name}.cdp-lock"):  # a second export to it at once is refused
-        _write(folder, parent, encode, ar_step, meta, obs, aot)
-    return folder
+    # torch.export and AOTInductor keep process-wide state while tracing and compiling (two exports from two
+    # threads at once failed inside torch), so a process exports one policy at a time.
+    with _EXPORTING:
+        policy.eval()
+        actor = CDPActor(policy, use_cache=use_cache, cache_dtype=torch.float32)
+        cfg = policy.config
+        dev = policy.device
+        specs = actor.state_specs()
+        g = torch.Generator().manual_seed(0)
+        obs = [torch.randn(batch, cfg.obs_frames, *policy.obs_shapes[k], generator=g).to(dev) for k in policy.obs_keys]
+        state = {k: torch.zeros(batch, *spec.shape, dtype=spec.dtype, device=dev) for k, spec in specs.items()}
+        started = time.perf_counter()
+        with torch.no_grad(), _eager(policy.sampler):
+            encode = torch.export.export(_Encode(policy), tuple(obs))
+            tokens = encode.module()(*obs)
+            inputs = [tokens, state["action_history"], state["history_mask"], state["chunk_obs"],
+                      torch.zeros(batch, dtype=torch.long, device=dev),
+                      torch.zeros(batch, cfg.horizon, policy.action_dim, device=dev)]
+            if actor.use_cache:
+                inputs.append(state["kv_cache"])
+            ar_step = torch.export.export(_ARStep(policy, actor.use_cache), tuple(inputs))
+        log.info("export: traced the encoder and the AR step in %.1f s", time.perf_counter() - started)
+        meta = {
+            "format": runtime.FORMAT,
+            "batch": batch,
+            "obs_keys": [k if isinstance(k, str) else list(k) for k in policy.obs_keys],
+            "obs_shapes": [list(policy.obs_shapes[k]) for k in policy.obs_keys],
+            "obs_frames": cfg.obs_frames,
+            "action_dim": policy.action_dim,
+            "history": cfg.history,
+            "chunk": cfg.chunk,
+            "n_valid": cfg.n_valid,
+            "horizon": cfg.horizon,
+            "use_cache": actor.use_cache,
+            "state_dtype": "float32",
+            "state_shapes": {k: list(spec.shape) for k, spec in specs.items() if k != "step"},
+            "device": str(dev),
+            "torch": torch.__version__,
+        }
+        parent = folder.resolve().parent
+        parent.mkdir(parents=True, exist_ok=True)
+        with run_lock(folder, path=parent / f".{folder.name}.cdp-lock"):  # a second export to it at once is refused
+            _write(folder, parent, encode, ar_step, meta, obs, aot)
+        return folder
 
 
 def _write(folder: Path, parent: Path, encode, ar_step, meta: dict, obs: list, aot: bool) -> None:
