@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
-from cdp.modules.diffusion import isa_caps, usable_cores
+from cdp.inference import isa_caps, usable_cores
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -3,7 +3,7 @@
     python benchmarks/deploy.py [--quick] [--hz 10] [--steps 160] [--aot] [--checkpoint PATH]
 
 Exports a policy (the official size, state observations, untrained weights unless ``--checkpoint``: latency
-does not depend on training) with ``policy.export``, then runs ``cdp_runtime.ExportedPolicy`` in a fresh
+does not depend on training) with ``cdp.export_policy``, then runs ``cdp_runtime.ExportedPolicy`` in a fresh
 process that cannot import cdp, as a robot computer would: at each tick of a ``--hz`` clock it reads the
 simulated robot (a point mass driven by the actions), acts, applies the action and sleeps to the next tick.
 Every act call is timed; AR steps (every n_valid-th call) and queue pops are reported apart, with the ticks
@@ -130,7 +130,7 @@ def main():
     args = p.parse_args()
     from torchrl.data import Bounded, Composite, Unbounded
 
-    from cdp import CDPConfig, CausalDiffusionPolicy
+    from cdp import CDPConfig, CausalDiffusionPolicy, export_policy
 
     if args.checkpoint:
         policy = CausalDiffusionPolicy.load(args.checkpoint).eval()
@@ -144,7 +144,7 @@ def main():
     steps = 3 * policy.config.n_valid if args.quick else args.steps
     OUT.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    folder = policy.export(OUT / ("exported_quick" if args.quick else "exported"), aot=args.aot)
+    folder = export_policy(policy, OUT / ("exported_quick" if args.quick else "exported"), aot=args.aot)
     export_s = time.perf_counter() - started
     rows = []
     for aot in ((False, True) if args.aot else (False,)):
@@ -173,7 +173,7 @@ def main():
              f"- policy: {'checkpoint ' + str(args.checkpoint) if args.checkpoint else 'untrained'}, width "
              f"{cfg.d_model}, {cfg.n_layers} layers, history {cfg.history}, chunk {cfg.chunk}, {cfg.n_valid} actions "
              f"an AR step, {cfg.num_inference_steps} DDIM steps, batch 1, state observations (39-d, 2 frames)",
-             f"- export: {export_s:.0f} s (`policy.export`{', aot=True' if args.aot else ''}); the robot loop runs in a "
+             f"- export: {export_s:.0f} s (`export_policy`{', aot=True' if args.aot else ''}); the robot loop runs in a "
              f"fresh process without cdp at {args.hz:g} Hz for {steps} ticks; 'busy core': another process spins "
              "on one core meanwhile",
              f"- CPU: {cpu_name()} ({cpu_isa()}); times in ms\n",

@@ -127,12 +127,12 @@ def compiled(chain, x, template: bool, stock_kernel: bool = False):
     import copy
     from unittest import mock
 
-    from cdp.modules import diffusion
-    from cdp.modules.diffusion import AUTOTUNE, cpp_gemm_template
+    from cdp.inference import kernels
+    from cdp.inference.kernels import AUTOTUNE, cpp_gemm_template
 
     options = {"freezing": True, "cpp_wrapper": True, **(AUTOTUNE if template else {})}
     fn = torch.compile(copy.deepcopy(chain), dynamic=False)
-    stock = mock.patch.object(diffusion, "_MICRO_GEMM_SIGNATURE", "") if stock_kernel else contextlib.nullcontext()
+    stock = mock.patch.object(kernels, "_MICRO_GEMM_SIGNATURE", "") if stock_kernel else contextlib.nullcontext()
     with stock, cpp_gemm_template(template), torch._inductor.config.patch(**options):
         t0 = time.perf_counter()
         fn(x)

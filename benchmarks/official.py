@@ -125,7 +125,7 @@ def our_step(pkg, L: int, optimized: bool, mkl: bool = False, dtype=None, stock_
     took Inductor's C++ template (MKL's packed GEMM, freezing alone), for a comparison in the same rounds;
     ``dtype``: optimised in that dtype (``optimize_for_inference(torch.bfloat16)``; the module stays float32);
     ``stock_kernel``: compiled (here, at once) with the template's micro-kernel as Inductor writes it, not
-    declared noexcept (``cdp.modules.diffusion._MICRO_GEMM_SIGNATURE``): what the step ran before that fix."""
+    declared noexcept (``cdp.inference.kernels._MICRO_GEMM_SIGNATURE``): what the step ran before that fix."""
     cfg = pkg.CDPConfig(history=L, chunk=CHUNK, n_valid=TARGETS, n_redundant=0, cyclic_period=L + TARGETS,
                         num_inference_steps=STEPS, dropout=0.0, **SIZE)
     torch.manual_seed(0)
@@ -138,7 +138,9 @@ def our_step(pkg, L: int, optimized: bool, mkl: bool = False, dtype=None, stock_
     if stock_kernel:
         from unittest import mock
 
-        with mock.patch.object(pkg.modules.diffusion, "_MICRO_GEMM_SIGNATURE", ""):  # never matched once
+        kernels = importlib.import_module(f"{pkg.__name__}.inference.kernels") if importlib.util.find_spec(
+            f"{pkg.__name__}.inference") else pkg.modules.diffusion  # where a --ref commit kept the patch
+        with mock.patch.object(kernels, "_MICRO_GEMM_SIGNATURE", ""):  # never matched once
             run()  # compiles
     # what the graph reads: bfloat16 weights, frozen in, where the step runs in bfloat16
     size = dtype.itemsize if optimized and dtype is not None else None
@@ -147,8 +149,8 @@ def our_step(pkg, L: int, optimized: bool, mkl: bool = False, dtype=None, stock_
 
 
 def our_exported_step(pkg, L: int, folder: Path):
-    """Our AR step as ``policy.export(folder, aot=True)`` packages it for a robot computer: all K denoising steps
-    one AOTInductor graph (the in-process step is a graph a denoising step), loaded as ``cdp_runtime`` loads
+    """Our AR step as ``export_policy(policy, folder, aot=True)`` packages it for a robot computer: all K
+    denoising steps one AOTInductor graph (the in-process step is a graph a denoising step), loaded as ``cdp_runtime`` loads
     it, called on the inputs of :func:`our_step`'s steady AR step (the chunk tokens cut to the newest chunk,
     as the actor's state holds them); ``run.max_abs_diff`` is its targets' largest difference from the
     eager sampler's on those inputs. Compiled at this thread count (the package's kernels keep it)."""
@@ -160,7 +162,8 @@ def our_exported_step(pkg, L: int, folder: Path):
     policy = pkg.CausalDiffusionPolicy.from_specs(Composite(observation=Unbounded(shape=(2, 39))),
                                                   Bounded(-1, 1, shape=(4,)), cfg).eval()
     started = time.perf_counter()
-    policy.export(folder, aot=True)
+    export = getattr(pkg, "export_policy", None) or (lambda policy, *a, **k: policy.export(*a, **k))  # older cdp
+    export(policy, folder, aot=True)
     package = importlib.import_module(f"{pkg.__name__}.runtime").load_program(folder, "ar_step")
     eager = pkg.modules.steady_ar_step(policy.sampler, 1, True)
     x = eager.inputs
@@ -266,8 +269,8 @@ def main():
                    help="also time ours optimised in bfloat16 where it is optimised (a CPU with native bfloat16: "
                         "AVX-512 BF16 or AMX; elsewhere optimize_for_inference warns that float32 is faster)")
     p.add_argument("--exported", action="store_true",
-                   help="also time, at --optimized-at, the AR step as policy.export(aot=True) packages it (one "
-                        "AOTInductor graph for all denoising steps; 5-8 minutes of compiling a thread count)")
+                   help="also time, at --optimized-at, the AR step as `export_policy(..., aot=True)` packages it "
+                        "(one AOTInductor graph for all denoising steps; 5-8 minutes of compiling a thread count)")
     p.add_argument("--rounds", type=int, default=6)
     p.add_argument("--name", default="official")
     args = p.parse_args()
@@ -347,7 +350,7 @@ def main():
              "the kernels it ran before the template (MKL's packed GEMM), in the same rounds"
              + ("; 'ours optimised, bf16' is `optimize_for_inference(torch.bfloat16)` (its weight bound at 2 bytes a "
                 "weight; its GEMM bound and MKL floor are float32's)" if args.bf16 else "")
-             + ("; 'ours exported' is the AR step as `policy.export(aot=True)` packages it for deployment: all "
+             + ("; 'ours exported' is the AR step as `export_policy(..., aot=True)` packages it for deployment: all "
                 "10 denoising steps one AOTInductor graph (the in-process step calls a graph a denoising step), "
                 "loaded as `cdp_runtime` loads it, on the same inputs (its weights as float32's)" if args.exported else "")
              + "; goals (issue 37): optimised <= 0.3x official, eager <= 0.8x at every L, optimised within 3x of "

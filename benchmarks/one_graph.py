@@ -20,7 +20,7 @@ import torch
 from _common import header, optimize, save_bars, write
 from cdp import CDPConfig
 from cdp.modules import DiffusionSampler
-from cdp.modules.diffusion import _identity_guards
+from cdp.inference.compile import _identity_guards
 from cdp.modules import steady_ar_step
 
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from cdp import CDPConfig
-from cdp.modules.diffusion import usable_cores
+from cdp.inference import usable_cores
 
 # Under `pytest -n N` (pytest-xdist) each worker gets its own share of the cores, and the processes it starts
 # inherit it: two workers that each ran 2 threads on 2 cores would make every small op wait for a thread that is

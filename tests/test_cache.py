@@ -128,7 +128,7 @@ def test_optimized_samplers_match_eager_each_with_graphs_of_its_own_compiled_at_
         # k: 2.5x slower), and only those: the stock template is what other compiles in the process get.
         kernels = micro_gemm_kernels("".join(code))
         assert kernels and all(flag for _, flag in kernels), kernels
-        from cdp.modules.diffusion import _MICRO_GEMM_SIGNATURE, _micro_gemm_class
+        from cdp.inference.kernels import _MICRO_GEMM_SIGNATURE, _micro_gemm_class
         assert _micro_gemm_class().TEMPLATE_KERNEL.count(_MICRO_GEMM_SIGNATURE) == 1
         # The template's kernels: at least one per linear layer 64 wide or more (MKL's path: 0; the action
         # embedding and head, 3 -> 64 and 64 -> 3, keep MKL).
@@ -144,7 +144,7 @@ def test_optimized_samplers_match_eager_each_with_graphs_of_its_own_compiled_at_
         torch.manual_seed(1)
         other = trained_looking(DiffusionSampler(action_dim=3, config=small)).eval()
         own = {B: steady_ar_step(other, B)()[0] for B in (2, 3)}
-        with caplog.at_level(logging.INFO, logger="cdp.modules.diffusion"):
+        with caplog.at_level(logging.INFO, logger="cdp"):
             other.optimize_for_inference(batch_sizes=(2,))
         assert (f"compiling the denoising step for batch 2, history 8, 4 cached slots, {torch.get_num_threads()} "
                 "thread(s) (2 graph(s))") in caplog.text
@@ -204,9 +204,9 @@ def _float32_looks_slower(monkeypatch):
     """Make ``dtype="auto"`` time the float32 step 50 ms slower than it is (so that it keeps bfloat16)."""
     import time as _time
 
-    from cdp.modules import diffusion
+    from cdp.inference import harness
 
-    real = diffusion.steady_ar_step
+    real = harness.steady_ar_step
 
     def steady_ar_step(s, *args, **kwargs):
         run, slow = real(s, *args, **kwargs), s._autocast_dtype is None
@@ -218,7 +218,7 @@ def _float32_looks_slower(monkeypatch):
             return out
         return timed
 
-    monkeypatch.setattr(diffusion, "steady_ar_step", steady_ar_step)
+    monkeypatch.setattr(harness, "steady_ar_step", steady_ar_step)
 
 
 def test_optimize_for_inference_bfloat16_tracks_float32(monkeypatch, caplog):
@@ -232,7 +232,7 @@ def test_optimize_for_inference_bfloat16_tracks_float32(monkeypatch, caplog):
     """
     import logging
 
-    from cdp.modules.diffusion import _native_bf16
+    from cdp.inference.cpu import native_bf16
 
     cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, n_heads=4,
                     cyclic_period=16, num_inference_steps=3)
@@ -240,10 +240,10 @@ def test_optimize_for_inference_bfloat16_tracks_float32(monkeypatch, caplog):
     sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
     ref, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)
     low = copy.deepcopy(sampler)
-    native = _native_bf16()
+    native = native_bf16()
     if native:
         _float32_looks_slower(monkeypatch)
-    with warnings.catch_warnings(record=True) as caught, caplog.at_level(logging.INFO, logger="cdp.modules.diffusion"):
+    with warnings.catch_warnings(record=True) as caught, caplog.at_level(logging.INFO, logger="cdp"):
         warnings.simplefilter("always")
         low.optimize_for_inference("auto" if native else torch.bfloat16, threads=None)
     assert any("no native bfloat16" in str(w.message) for w in caught) == (not native)
@@ -268,13 +268,13 @@ def test_optimize_for_inference_bfloat16_tracks_float32(monkeypatch, caplog):
 def test_float16_follows_the_cpus_float16_not_its_bfloat16(monkeypatch):
     """A CPU with native bfloat16 but not float16 (Zen 4: AVX-512 BF16, no AVX-512 FP16) is warned off float16,
     and one with native float16 is not. (No batch sizes: nothing compiles at the call.)"""
-    from cdp.modules import diffusion
+    from cdp.inference import cpu
 
     cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, cyclic_period=16,
                     num_inference_steps=2)
-    monkeypatch.setattr(diffusion, "_native_bf16", lambda: True)
+    monkeypatch.setattr(cpu, "native_bf16", lambda: True)
     for fp16, warned in ((False, True), (True, False)):
-        monkeypatch.setattr(diffusion, "_native_fp16", lambda: fp16)
+        monkeypatch.setattr(cpu, "native_fp16", lambda: fp16)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             DiffusionSampler(action_dim=3, config=cfg).optimize_for_inference(torch.float16, threads=None)
@@ -285,17 +285,17 @@ def test_native_bfloat16_follows_the_kernels_caps(monkeypatch):
     """An AVX-512 BF16 CPU whose kernels are capped below it (``ATEN_CPU_CAPABILITY=avx2``, or oneDNN's
     ``ONEDNN_MAX_CPU_ISA`` below AVX512_CORE_BF16) runs bfloat16 as an AVX2-only CPU does, emulated, and
     ``optimize_for_inference`` says why; AVX-NE-CONVERT counts at AVX2. In a fresh process torch reports the
-    environment's cap, which ``_native_bf16`` reads."""
-    from cdp.modules import diffusion
+    environment's cap, which ``native_bf16`` reads."""
+    from cdp.inference import cpu as diffusion
 
     def native(capability, onednn=None, units=(True, False)):
         monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
-        monkeypatch.setattr(diffusion, "_bf16_units", lambda: units)
+        monkeypatch.setattr(diffusion, "bf16_units", lambda: units)
         if onednn is None:
             monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
         else:
             monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", onednn)
-        return diffusion._native_bf16.__wrapped__()
+        return diffusion.native_bf16.__wrapped__()
 
     assert native("AVX512") and native("AVX512", "avx512_core_amx") and native("AVX512", "ALL")
     assert native("AVX512", "A_LEVEL_NOT_KNOWN_YET")  # not taken for a cap
@@ -305,20 +305,20 @@ def test_native_bfloat16_follows_the_kernels_caps(monkeypatch):
 
     cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, cyclic_period=16,
                     num_inference_steps=2)
-    monkeypatch.setattr(diffusion, "_native_bf16", lambda: False)
+    monkeypatch.setattr(diffusion, "native_bf16", lambda: False)
     monkeypatch.setenv("ATEN_CPU_CAPABILITY", "avx2")
     monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
     monkeypatch.delenv("MKL_ENABLE_INSTRUCTIONS", raising=False)
     for units, why in (((True, False), "this CPU has native bfloat16 but this process's kernels are capped below "
                         "it (ATEN_CPU_CAPABILITY=avx2)"), ((False, False), "this CPU has no native bfloat16 (no ")):
-        monkeypatch.setattr(diffusion, "_bf16_units", lambda: units)
+        monkeypatch.setattr(diffusion, "bf16_units", lambda: units)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")  # no batch sizes: nothing compiles at the call
             DiffusionSampler(action_dim=3, config=cfg).optimize_for_inference(torch.bfloat16, threads=None)
         assert any(why in str(w.message) for w in caught), [str(w.message) for w in caught]
 
-    code = ("import torch; from cdp.modules.diffusion import _native_bf16; "
-            "print(torch.backends.cpu.get_cpu_capability(), _native_bf16())")
+    code = ("import torch; from cdp.inference.cpu import native_bf16; "
+            "print(torch.backends.cpu.get_cpu_capability(), native_bf16())")
     env = {**os.environ, "ATEN_CPU_CAPABILITY": "default"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
     assert out.split() == ["DEFAULT", "False"], out
@@ -329,16 +329,16 @@ def test_optimize_for_inference_auto_is_float32_alone_without_native_bfloat16(mo
     both are compiled and timed: the bfloat16 test above.)"""
     import logging
 
-    from cdp.modules import diffusion
+    from cdp.inference import cpu
 
     cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1, n_heads=4,
                     cyclic_period=16, num_inference_steps=3)
     torch.manual_seed(0)
     sampler = trained_looking(DiffusionSampler(action_dim=3, config=cfg)).eval()
     ref, _ = run_ar_steps(sampler, cfg, 2, use_cache=True)
-    monkeypatch.setattr(diffusion, "_native_bf16", lambda: False)
+    monkeypatch.setattr(cpu, "native_bf16", lambda: False)
     _float32_looks_slower(monkeypatch)  # even so: bfloat16 is not tried
-    with caplog.at_level(logging.INFO, logger="cdp.modules.diffusion"):
+    with caplog.at_level(logging.INFO, logger="cdp"):
         sampler.optimize_for_inference("auto", threads=None)
     assert "float32, as this cpu has no native bfloat16" in caplog.text
     assert "bfloat16 chosen" not in caplog.text
@@ -360,7 +360,9 @@ def test_threads_are_chosen_by_measurement_quiet_and_under_load_fewest_within_te
 
     import contextlib
 
-    import cdp.modules.diffusion as diffusion
+    import subprocess as _subprocess
+
+    from cdp.inference import cpu, harness
     loaded = []  # set while choose_threads times under its busy core (a stand-in: sleeps feel no load)
 
     @contextlib.contextmanager
@@ -374,7 +376,7 @@ def test_threads_are_chosen_by_measurement_quiet_and_under_load_fewest_within_te
 
     try:
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(diffusion, "busy_core", busy_core)
+            mp.setattr(harness, "busy_core", busy_core)
             assert choose_threads(step_taking({1: 20, 2: 19}), most=2) == 1, "a second thread within 10 %: one"
             assert choose_threads(step_taking({1: 20, 2: 8}), most=2) == 2, "a second thread 2.5x faster: two"
             assert choose_threads(step_taking({1: 20, 2: 8, 3: 30}), most=3) == 2  # candidates 1, 2, 3
@@ -382,20 +384,20 @@ def test_threads_are_chosen_by_measurement_quiet_and_under_load_fewest_within_te
             slow_loaded = step_taking({1: 20, 2: 12}, busy={1: 21, 2: 60})
             assert choose_threads(slow_loaded, most=2) == 1
             assert choose_threads(slow_loaded, most=2, load=False) == 2, "quiet only"
-            mp.setattr(diffusion, "busy_core", lambda: diffusion.subprocess.Popen(["/nonexistent/python"]))
+            mp.setattr(harness, "busy_core", lambda: _subprocess.Popen(["/nonexistent/python"]))
             assert choose_threads(slow_loaded, most=2) == 2, "no process to start: quiet only, not an error"
             assert not loaded
         assert torch.get_num_threads() == before, "choose_threads leaves the count as it found it"
-        with diffusion.busy_core() as spinner:  # the real one: a process running, gone on exit
+        with harness.busy_core() as spinner:  # the real one: a process running, gone on exit
             assert spinner.poll() is None
         assert spinner.poll() is not None
         # The default ceiling is the usable cores, not the count a first call set: a second call can choose more.
         torch.set_num_threads(1)
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(diffusion, "usable_cores", lambda: 4)
-            mp.setattr(diffusion, "busy_core", busy_core)
+            mp.setattr(cpu, "usable_cores", lambda: 4)
+            mp.setattr(harness, "busy_core", busy_core)
             assert choose_threads(step_taking({1: 30, 2: 20, 4: 8})) == 4
-            mp.setattr(diffusion, "usable_cores", lambda: 1)
+            mp.setattr(cpu, "usable_cores", lambda: 1)
             assert choose_threads(lambda: pytest.fail("one core: nothing to time")) == 1
         torch.set_num_threads(before)
         cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2, cyclic_period=16,

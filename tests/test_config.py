@@ -114,5 +114,8 @@ def test_python_m_cdp_train_takes_the_train_arguments():
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "cdp.train", "--help"], capture_output=True, text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-m", "cdp", "train", "--help"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and "usage: cdp train" in r.stdout and "--config" in r.stdout
+    # The old entry (train.py no longer imports the CLI above it) says where the entry went.
+    r = subprocess.run([sys.executable, "-m", "cdp.train", "--help"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and "run `python -m cdp train ...`" in r.stderr, r.stderr

@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from cdp import CDPActor, CDPConfig, CausalDiffusionPolicy
+from cdp import CDPActor, CDPConfig, CausalDiffusionPolicy, export_policy
 from cdp.cli import main
 from cdp.folders import FolderError
 from helpers import micro_gemm_kernels
@@ -99,7 +99,7 @@ def test_exported_batch_and_uncached_policies_act_as_the_actor(tmp_path):
 
     obs = torch.randn(13, 2, 2, OBS, generator=torch.Generator().manual_seed(4))
     for name, policy in (("cached", make_policy()), ("uncached", make_policy(temporal_mask="causal"))):
-        folder = policy.export(tmp_path / name, batch=2)
+        folder = export_policy(policy, tmp_path / name, batch=2)
         exported = ExportedPolicy(folder)
         assert exported.meta["use_cache"] == (name == "cached")
         got = torch.stack([exported.act({"observation": obs[t]}) for t in range(obs.shape[0])])
@@ -114,10 +114,10 @@ def test_export_keeps_a_users_folder_and_names_a_wrong_observation(tmp_path):
     mine.mkdir()
     (mine / "notes.txt").write_text("keep me")
     with pytest.raises(FolderError, match="holds files and is not a cdp export"):
-        policy.export(mine)
+        export_policy(policy, mine)
     assert (mine / "notes.txt").read_text() == "keep me"
-    folder = policy.export(tmp_path / "exported")
-    policy.export(folder)  # an earlier export is replaced, and nothing is left beside it
+    folder = export_policy(policy, tmp_path / "exported")
+    export_policy(policy, folder)  # an earlier export is replaced, and nothing is left beside it
     assert sorted(p.name for p in tmp_path.iterdir()) == ["exported", "mine"]
     exported = ExportedPolicy(folder)
     with pytest.raises(ValueError, match=r"'observation' has shape \[1, 2, 4\]"):
@@ -136,19 +136,19 @@ def test_export_refuses_a_symlink_and_a_second_export_at_once(tmp_path):
     target.mkdir()
     (tmp_path / "link").symlink_to(target)
     with pytest.raises(FolderError, match="symbolic link"):
-        policy.export(tmp_path / "link")
+        export_policy(policy, tmp_path / "link")
     assert (tmp_path / "link").is_symlink() and list(target.iterdir()) == []
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
         (tmp_path / ".exported.cdp-lock").write_text(json.dumps(
             {"pid": live.pid, "host": os.uname().nodename, "started": _start_time(live.pid)}))
         with pytest.raises(FolderError, match="in use by another cdp process"):
-            policy.export(tmp_path / "exported")
+            export_policy(policy, tmp_path / "exported")
         assert not (tmp_path / "exported").exists()
     finally:
         live.kill()
         live.wait()
-    policy.export(tmp_path / "exported")
+    export_policy(policy, tmp_path / "exported")
     assert (tmp_path / "exported" / "export.json").exists() and not (tmp_path / ".exported.cdp-lock").exists()
 
 
@@ -159,7 +159,7 @@ def test_exports_from_two_threads_at_once_both_finish(tmp_path):
 
     def export(name):
         try:
-            policy.export(tmp_path / name)
+            export_policy(policy, tmp_path / name)
         except Exception as e:  # noqa: BLE001  (reported below)
             errors.append(f"{name}: {type(e).__name__}: {e}")
 

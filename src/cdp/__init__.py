@@ -11,12 +11,16 @@ __version__ = "0.1.0"
 
 
 def __getattr__(name):
-    # The actor imports torchrl's env machinery; load it on first use.
+    # The actor imports torchrl's env machinery, the export torch.export's; load them on first use.
     if name == "CDPActor":
         from .actor import CDPActor
 
         return CDPActor
+    if name == "export_policy":
+        from .export import export_policy
+
+        return export_policy
     raise AttributeError(f"module 'cdp' has no attribute {name!r}")
 
 
-__all__ = ["CDPConfig", "CausalDiffusionPolicy", "CDPActor", "__version__"]
+__all__ = ["CDPConfig", "CausalDiffusionPolicy", "CDPActor", "export_policy", "__version__"]

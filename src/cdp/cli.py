@@ -598,7 +598,7 @@ def cmd_eval(args):
         policy.optimize_for_inference(dtype, batch_sizes=(args.num_envs,))
     # What the episodes really ran: the device, the step's dtype, compiled or eager, the threads, and the ISA
     # level torch's CPU kernels ran at, with the environment's caps on it (ATEN_CPU_CAPABILITY and the like).
-    from .modules.diffusion import isa_caps
+    from .inference import isa_caps
 
     ran = {"device": str(policy.device), "compute_dtype": str(policy.sampler.compute_dtype).removeprefix("torch."),
            "optimize": args.optimize, "threads": torch.get_num_threads(),
@@ -660,13 +660,14 @@ def cmd_history_use(args):
 
 def cmd_export(args):
     """A checkpoint's encoder and cached AR step as programs that run with torch alone (see cdp.export)."""
+    from .export import export_policy
     from .policy import CausalDiffusionPolicy
 
     _at_least("--batch", args.batch, 1)
     if not Path(args.checkpoint).exists():
         raise CLIError(f"--checkpoint {args.checkpoint} does not exist")
     policy = CausalDiffusionPolicy.load(args.checkpoint, map_location=args.device or "cpu")
-    folder = policy.export(args.out, batch=args.batch, aot=args.aot)
+    folder = export_policy(policy, args.out, batch=args.batch, aot=args.aot)
     print(f"wrote {folder}: load it with `from cdp_runtime import ExportedPolicy` (sys.path += [{str(folder)!r}])")
     return folder
 

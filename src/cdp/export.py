@@ -184,7 +184,7 @@ def _write(folder: Path, parent: Path, encode, ar_step, meta: dict, obs: list, a
         shutil.copyfile(runtime.__file__, work / "cdp_runtime.py")
         (work / "export.json").write_text(json.dumps(meta, indent=1))
         if aot:
-            from .modules.diffusion import AUTOTUNE, cpp_gemm_template
+            from .inference.kernels import AUTOTUNE, cpp_gemm_template
 
             # As optimize_for_inference compiles float32 on a CPU: frozen weights, GEMMs on Inductor's C++
             # template (AOTInductor's defaults keep MKL's unpacked GEMM, which reads every weight cold).

@@ -257,17 +257,6 @@ class CausalDiffusionPolicy(TensorDictSequential):
             obs.set(key, self.normalizer.normalize(key, x))
         return obs
 
-    def export(self, folder, batch: int = 1, aot: bool = False):
-        """Write the encoder and the cached AR step for deployment with torch alone (see :mod:`cdp.export`).
-
-        Load the folder with its ``cdp_runtime.py`` (:class:`cdp.runtime.ExportedPolicy`), which steps the
-        programs as :class:`~cdp.CDPActor` does and gives the same actions (zero noise) to float precision.
-        ``aot=True`` also compiles them with AOTInductor. Returns the folder.
-        """
-        from .export import export_policy
-
-        return export_policy(self, folder, batch=batch, aot=aot)
-
     def encode(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Observation tokens ``[*batch, T_mem, D]`` of a tensordict of observations."""
         return self.encoder(self.normalized_observation(tensordict)).get(("cdp", "obs_tokens"))

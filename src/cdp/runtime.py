@@ -67,11 +67,11 @@ class ExportedPolicy:
     Example:
         >>> import torch, tempfile
         >>> from torchrl.data import Bounded, Composite, Unbounded
-        >>> from cdp import CDPConfig, CausalDiffusionPolicy
+        >>> from cdp import CDPConfig, CausalDiffusionPolicy, export_policy
         >>> cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=2)
         >>> policy = CausalDiffusionPolicy.from_specs(
         ...     Composite(observation=Unbounded(shape=(2, 5))), Bounded(-1, 1, shape=(3,)), cfg).eval()
-        >>> folder = policy.export(tempfile.mkdtemp())
+        >>> folder = export_policy(policy, tempfile.mkdtemp())
         >>> exported = ExportedPolicy(folder)
         >>> exported.reset()
         >>> exported.act({"observation": torch.zeros(1, 2, 5)}).shape

@@ -1,7 +1,7 @@
 """Training: AdamW, cosine LR with warm-up, EMA, atomic checkpoints, exact resume, DDP.
 
 Run it as ``cdp train ...`` or, for several processes,
-``torchrun --nproc_per_node N -m cdp.train ...`` (same arguments): each rank
+``torchrun --nproc_per_node N -m cdp train ...`` (same arguments): each rank
 draws its own windows, gradients are averaged by ``DistributedDataParallel``
 (gloo on CPU, nccl on GPU), and rank 0 logs and writes checkpoints.
 """
@@ -492,9 +492,5 @@ def make_logger(kind: str, out: Path, name: str = "cdp"):
     return get_logger(kind, logger_name=str(out), experiment_name=name)
 
 
-if __name__ == "__main__":  # `torchrun --nproc_per_node N -m cdp.train ...` takes `cdp train`'s arguments
-    import sys
-
-    from .cli import main
-
-    raise SystemExit(main(["train", *sys.argv[1:]]))
+if __name__ == "__main__":  # the entry is the CLI's (cdp/__main__.py): this module does not import it
+    raise SystemExit("cdp: error: run `python -m cdp train ...` (under torchrun: `torchrun ... -m cdp train ...`)")
