@@ -34,9 +34,6 @@ machine with cores to spare): each adds its runs to the record under a lock. Wri
 from __future__ import annotations
 
 import argparse
-import contextlib
-import fcntl
-import json
 import math
 import statistics
 import time
@@ -45,6 +42,9 @@ from pathlib import Path
 import torch
 
 from _common import RESULTS, header, set_threads
+from _study import Partial, Record, median_or, print_left, run_plan, std
+from _study import cell as _cell
+from _study import paired as _paired
 
 TASKS = ("reach", "disassemble")          # fixed before any run: both succeed well when clean (paper_table.md)
 BUDGET_TASK = "reach"
@@ -55,7 +55,6 @@ LEVELS = {"frozen": ("0.05,10", "0.1,10", "0.2,10"),       # a stall starts with
           "dropped": ("0.25", "0.5", "0.75"),              # each frame lost with p
           "latency": ("2", "4", "8"),                      # frames d steps late
           "blackout": ("10,zeros", "20,zeros", "40,zeros")}  # k steps of zeros, once an episode
-T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
 # What a run costs when none of its kind is recorded yet (this 2-core VM): training seconds a step by
 # (suite, method), evaluation seconds an episode by suite, demonstration seconds an episode by suite.
 DEFAULT_COST = {"train_step": {("metaworld", "cdp"): 0.12, ("metaworld", "dp"): 0.06,
@@ -220,31 +219,26 @@ def _diagnose(policy, suite, task, seed, args) -> dict:
     return {k: r[k] for k in ("loss", "loss_gap", "action_change", "windows", "shift") if k in r}
 
 
-def partial_path(key: str, args) -> Path:
-    """Where a run's evaluations so far are kept until the run is recorded (in the work folder)."""
-    return args.work / "partial" / (key.replace("/", "_") + ".json")
+def partial(key: str, args) -> Partial:
+    """A run's evaluations so far, kept until the run is recorded (in the work folder)."""
+    return Partial(args.work / "partial" / (key.replace("/", "_") + ".json"))
 
 
 def run_one(study, suite, task, kind, seed, steps, args) -> dict:
     """One run; each evaluation is kept in its partial file as it ends, so an interrupted run resumes from its
     finished checkpoint and its evaluations so far."""
-    part = partial_path(run_key(study, suite, task, kind, seed, steps), args)
-    out = json.loads(part.read_text()) if part.exists() else {}
+    part = partial(run_key(study, suite, task, kind, seed, steps), args)
+    out = part.data
     policy, train_s, ds, source = _train(suite, task, kind, seed, steps, args)
     if not out:
-        out = {"study": study, "suite": suite, "task": task, "kind": kind, "seed": seed, "steps": steps,
-               "source": source, "train_seconds": None if train_s is None else round(train_s),
-               "demos": ds.n_episodes, "frames": len(ds),
-               "distinct_start_states": ds.meta.get("distinct_start_states"), "episodes": args.episodes,
-               # evaluate() seeds the policy's sampling noise since 2026-12-18; runs without this field drew it
-               # from torch's global RNG (the same episodes, other noise)
-               "eval_noise_seeded": True}
-
-    def keep():
-        part.parent.mkdir(parents=True, exist_ok=True)
-        tmp = part.with_name(part.name + ".tmp")
-        tmp.write_text(json.dumps(out, indent=1))
-        tmp.replace(part)
+        out.update({"study": study, "suite": suite, "task": task, "kind": kind, "seed": seed, "steps": steps,
+                    "source": source, "train_seconds": None if train_s is None else round(train_s),
+                    "demos": ds.n_episodes, "frames": len(ds),
+                    "distinct_start_states": ds.meta.get("distinct_start_states"), "episodes": args.episodes,
+                    # evaluate() seeds the policy's sampling noise since 2026-12-18; runs without this field drew
+                    # it from torch's global RNG (the same episodes, other noise)
+                    "eval_noise_seeded": True})
+    keep = part.keep
 
     if "clean" not in out:
         out["clean"] = _evaluate(policy, suite, task, seed, args)
@@ -318,8 +312,8 @@ def estimate(todo, runs, args) -> float:
         demos_left(suite, task, seed, args, cdp) * DEFAULT_COST["demo"][suite] for (suite, task, seed), cdp in seeds.items())
     for study, suite, task, kind, seed, steps in todo:
         same = [r for r in runs.values() if (r["suite"], r["kind"]) == (suite, kind) and (r["train_seconds"] or 0) > 0]
-        per_step = (statistics.median(r["train_seconds"] / r["steps"] for r in same) if same
-                    else DEFAULT_COST["train_step"][(suite, kind)])
+        per_step = median_or([r["train_seconds"] / r["steps"] for r in same],
+                             DEFAULT_COST["train_step"][(suite, kind)])
         evals = [e for r in runs.values() if r["suite"] == suite for e in _evals(r)]
         per_episode = (sum(e["seconds"] for e in evals) / sum(e["episodes"] for e in evals) if evals
                        else DEFAULT_COST["episode"][suite])
@@ -332,47 +326,13 @@ def _evals(r):
     return [r["clean"], *(e for levels in r.get("degraded", {}).values() for e in levels.values())]
 
 
-@contextlib.contextmanager
-def locked(record: Path):
-    """Hold the record's lock: commands for other seeds may run beside this one (a machine with cores to
-    spare) and each must add its runs to the record as it is on disk, not to its own copy of it."""
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    with open(record.with_name(record.name + ".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        yield json.loads(record.read_text()) if record.exists() else {}
-
-
-def write_record(record: Path, runs: dict):
-    tmp = record.with_name(record.name + ".tmp")
-    tmp.write_text(json.dumps(runs, indent=1))
-    tmp.replace(record)  # atomic: a killed run never leaves half a record
-
-
-def add_run(record: Path, key: str, run: dict) -> dict:
-    """The record on disk with ``run`` added under ``key``, written back; the whole record, for the report."""
-    with locked(record) as runs:
-        runs[key] = run
-        write_record(record, runs)
-    return runs
-
-
 # --- the report -----------------------------------------------------------------------------------------------
-
-
-def _std(xs):
-    return statistics.stdev(xs) if len(xs) > 1 else 0.0
 
 
 def paired(cdp: dict, dp: dict):
     """CDP minus DP in points over the seeds both have: (mean, se, n, CDP ahead in, verdict) or None."""
-    both = sorted(set(cdp) & set(dp))
-    if len(both) < 2:
-        return None
-    d = [100 * (cdp[s] - dp[s]) for s in both]
-    m, se = statistics.mean(d), _std(d) / len(d) ** 0.5
-    t = T95.get(len(d) - 1, 1.96)
-    verdict = "CDP ahead" if m > t * se else "DP ahead" if m < -t * se else "within the spread"
-    return m, se, len(d), sum(x > 0 for x in d), verdict
+    p = _paired(cdp, dp)
+    return None if p is None else (p[0], p[1], len(p[2]), p[3], p[4])
 
 
 def _success(runs, study, suite, task, kind, steps, name=None, level=None) -> dict:
@@ -386,13 +346,6 @@ def _success(runs, study, suite, task, kind, steps, name=None, level=None) -> di
 
 
 SUITE_NAMES = {"metaworld": "MetaWorld", "robofactory": "Lift Barrier"}
-
-
-def _cell(xs: dict) -> str:
-    if not xs:
-        return "-"
-    v = [100 * x for x in xs.values()]
-    return f"{statistics.mean(v):.0f}" + (f" ± {_std(v):.0f}" if len(v) > 1 else "")
 
 
 def report(runs: dict, args, name: str) -> str:
@@ -477,7 +430,7 @@ def report(runs: dict, args, name: str) -> str:
                     if not vals[0]:
                         continue
                     ax.errorbar(range(len(xs)), [100 * statistics.mean(v.values()) for v in vals],
-                                yerr=[100 * _std(list(v.values())) for v in vals], fmt=style, capsize=3,
+                                yerr=[100 * std(list(v.values())) for v in vals], fmt=style, capsize=3,
                                 label=f"{kind.upper()} ({len(vals[0])} seeds)")
                 ax.set_xticks(range(len(xs)), xs, fontsize=7)
                 ax.set_title(f"{task}: {deg}", fontsize=9)
@@ -502,7 +455,7 @@ def report(runs: dict, args, name: str) -> str:
             pts = [(s, v) for s, v in pts if v]
             if pts:
                 ax.errorbar([s for s, _ in pts], [100 * statistics.mean(v.values()) for _, v in pts],
-                            yerr=[100 * _std(list(v.values())) for _, v in pts], fmt=style, capsize=3,
+                            yerr=[100 * std(list(v.values())) for _, v in pts], fmt=style, capsize=3,
                             label=kind.upper())
         for s in steps_run:
             c = _success(runs, "budget", "metaworld", BUDGET_TASK, "cdp", s)
@@ -559,22 +512,16 @@ def main():
         args.work = args.work.parent / "history_study_quick"  # never resume a real run's checkpoints at 4 steps
     set_threads(args.threads)
     name = "history_study_quick" if args.quick else "history_study"
-    record = RESULTS / f"{name}_runs.json"
-    runs = json.loads(record.read_text()) if record.exists() else {}
+    record = Record(RESULTS / f"{name}_runs.json")
+    runs = record.read()
     todo = [q for q in plan(args) if run_key(*q) not in runs]
     if args.dry_run:
         todo = [q for q in todo if not same_run(runs, *q, args)]  # those cost nothing
-        print(f"{args.command}: {len(todo)} of {len(plan(args))} runs left, about {estimate(todo, runs, args):.1f} h "
-              "here (from the recorded runs' costs)")
-        return
-    for q in todo:
-        with locked(record) as runs:
-            if run_key(*q) in runs:  # another command recorded it meanwhile
-                continue
-        runs = add_run(record, run_key(*q), same_run(runs, *q, args) or run_one(*q, args))
-        partial_path(run_key(*q), args).unlink(missing_ok=True)  # recorded: its partial file is done with
-        r = runs[run_key(*q)]
-        print(run_key(*q), f"clean {r['clean']['success']:.2f}", flush=True)
+        return print_left(args.command, len(todo), len(plan(args)), estimate(todo, runs, args))
+    runs = run_plan(todo, record, lambda q: run_key(*q),
+                    lambda q: same_run(record.read(), *q, args) or run_one(*q, args),
+                    said=lambda key, r: f"clean {r['clean']['success']:.2f}",
+                    recorded=lambda q: partial(run_key(*q), args).done())
     report(runs, args, name)
 
 

@@ -7,14 +7,15 @@ Both methods of a pair get the same demonstrations (10 per task from the
 scripted expert), encoder, model size, optimiser, steps and evaluation:
 20 episodes at 3 checkpoints, the mean of the best 2 (3D Diffusion
 Policy's protocol, scaled down). Each finished run is recorded in
-``results/paper_table_runs.json`` at once, so an interrupted benchmark
-resumes where it stopped. Writes ``results/paper_table.md`` and
-``paper_table_noise.png``.
+``results/paper_table_runs.json`` at once, and a run's evaluations as they
+end (``_study.py``: the trainer's checkpoint at each, in the work folder), so
+an interrupted benchmark resumes where it stopped, mid-run too. ``--dry-run``
+says what is left and what it would cost. Writes ``results/paper_table.md``
+and ``paper_table_noise.png``.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
@@ -22,6 +23,7 @@ from pathlib import Path
 import torch
 
 from _common import RESULTS, header, set_threads
+from _study import Partial, Record, TrainerFactory, median_or, paired, print_left, run_plan, std, train_evaluating
 from cdp.cli import _build_policy
 from cdp.data import DemoDataset, collect_demos
 from cdp.evaluate import evaluate
@@ -58,37 +60,53 @@ def dataset(root: Path, task: str, obs: str, args, seed: int = 0) -> DemoDataset
     return DemoDataset.load(path)
 
 
+def run_name(task, obs, kind, seed) -> str:
+    """The run's folder and partial file in the work folder."""
+    return f"{task}-{obs}-{kind}" + (f"-seed{seed}" if seed else "")
+
+
 def run_one(task, obs, policy_kind, ds, args, work: Path, seed: int = 0) -> dict:
     """A seed varies the demonstrations (``dataset``), the training and the evaluation episodes together."""
-    torch.manual_seed(seed)
-    policy = _build_policy(ds, model_config(policy_kind), policy_kind)
+    name = run_name(task, obs, policy_kind, seed)
     tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
                        ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
     env_kwargs = ds.meta.get("env_kwargs", {})
-    evals = []
 
-    def eval_fn(p):
-        r = evaluate(p, f"metaworld/{task}", obs, episodes=args.eval_episodes, max_steps=args.max_steps,
-                     seed=100_000 + 1000 * seed, env_kwargs=env_kwargs)
-        evals.append(r["success_rate"])
-        return r
+    def success(p, noise=0.0):
+        return evaluate(p, f"metaworld/{task}", obs, episodes=args.eval_episodes, max_steps=args.max_steps,
+                        noise=noise, seed=100_000 + 1000 * seed, env_kwargs=env_kwargs)["success_rate"]
 
-    trainer = Trainer(policy, ds, tcfg, work / (f"{task}-{obs}-{policy_kind}" + (f"-seed{seed}" if seed else "")),
-                      progress=False, overwrite=True)  # an unrecorded (killed) run is trained again
+    part = Partial(work / "partial" / f"{name}.json")
+
+    def build():  # the global RNG seeded, as the runs recorded before the study runner were built
+        torch.manual_seed(seed)
+        return _build_policy(ds, model_config(policy_kind), policy_kind)
+
+    factory = TrainerFactory(build, ds, tcfg, work / name)
     t0 = time.time()
-    for k in range(1, args.evals + 1):
-        trainer.fit(steps=args.steps * k // args.evals - trainer.step)
-        eval_fn(trainer.ema.model)
-    trainer.save()
+    trainer, evals = train_evaluating(factory, args.steps, args.evals, success, part)
     best = sorted(evals, reverse=True)[: args.best]
-    out = {"task": task, "obs": obs, "policy": policy_kind, "seed": seed, "evals": evals, "score": sum(best) / len(best),
-           "seconds": round(time.time() - t0), "final_loss": sum(trainer.history[-50:]) / 50}
+    out = {"task": task, "obs": obs, "policy": policy_kind, "seed": seed, "evals": list(evals),
+           "score": sum(best) / len(best), "seconds": round(time.time() - t0),
+           "train_seconds": round(trainer.train_seconds),
+           "final_loss": sum(trainer.history[-50:]) / max(1, len(trainer.history[-50:]))}
     if obs == "point_cloud" and task in NOISE_TASKS:
-        out["noise"] = {str(n): evaluate(trainer.ema.model, f"metaworld/{task}", obs, episodes=args.eval_episodes,
-                                         max_steps=args.max_steps, noise=n, seed=100_000 + 1000 * seed,
-                                         env_kwargs=env_kwargs)["success_rate"]
-                        for n in NOISE_LEVELS}
+        noise = part.data.setdefault("noise", {})
+        for n in NOISE_LEVELS:
+            if str(n) not in noise:
+                noise[str(n)] = success(trainer.ema.model, n)
+                part.keep()
+        out["noise"] = dict(noise)
     return out
+
+
+def _todo_cost(todo, runs) -> float:
+    """Hours the runs left would take here, from the recorded runs' seconds (2 minutes a run where none is)."""
+    seconds = 0.0
+    for task, obs, kind, seed in todo:
+        same = [r["seconds"] for r in runs.values() if (r["obs"], r["policy"]) == (obs, kind) and "seconds" in r]
+        seconds += median_or(same, 120.0)
+    return seconds / 3600
 
 
 def main():
@@ -112,6 +130,7 @@ def main():
     p.add_argument("--work", type=Path, default=Path("outputs/paper_table"))
     p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
     p.add_argument("--report-only", action="store_true", help="write the table from the runs recorded so far")
+    p.add_argument("--dry-run", action="store_true", help="say how many runs are left and what they would cost")
     args = p.parse_args()
     if args.quick:
         args.steps, args.demos, args.max_steps, args.eval_episodes, args.evals, args.best = 4, 1, 60, 1, 1, 1
@@ -119,24 +138,24 @@ def main():
         args.work = args.work.parent / "paper_table_quick"  # never resume a real run's checkpoints at 4 steps
     set_threads(args.threads)
     name = "paper_table_quick" if args.quick else args.name
-    record = RESULTS / f"{name}_runs.json"
-    runs = json.loads(record.read_text()) if record.exists() else {}
+    record = Record(RESULTS / f"{name}_runs.json")
+    runs = record.read()
     if args.report_only:
         return report(runs, args, name)
-    for seed in args.seeds:
-        for task in args.tasks:
-            for obs in args.obs:
-                if all(run_key(task, obs, kind, seed) in runs for kind in ("cdp", "dp")):
-                    continue
-                ds = dataset(args.work / "data", task, obs, args, seed)
-                for kind in ("cdp", "dp"):
-                    key = run_key(task, obs, kind, seed)
-                    if key in runs:
-                        continue
-                    runs[key] = run_one(task, obs, kind, ds, args, args.work, seed)
-                    RESULTS.mkdir(parents=True, exist_ok=True)
-                    record.write_text(json.dumps(runs, indent=2))
-                    print(key, runs[key], flush=True)
+    plan = [(task, obs, kind, seed) for seed in args.seeds for task in args.tasks for obs in args.obs
+            for kind in ("cdp", "dp")]
+    if args.dry_run:
+        todo = [q for q in plan if run_key(*q) not in runs]
+        return print_left("paper_table", len(todo), len(plan), _todo_cost(todo, runs))
+
+    def run(q):
+        task, obs, kind, seed = q
+        return run_one(task, obs, kind, dataset(args.work / "data", task, obs, args, seed), args, args.work, seed)
+
+    def recorded(q):  # a recorded run's evaluations so far are done with
+        Partial(args.work / "partial" / f"{run_name(*q)}.json").done()
+
+    runs = run_plan(plan, record, lambda q: run_key(*q), run, said=lambda key, r: str(r), recorded=recorded)
     report(runs, args, name)
 
 
@@ -148,7 +167,7 @@ def noise_curves(runs) -> dict:
             rs = [r for k, r in sorted(runs.items()) if _is_run(k, task, "point_cloud", kind) and "noise" in r]
             if rs:
                 xs = {n: [r["noise"][str(n)] for r in rs] for n in NOISE_LEVELS}
-                out[task, kind] = ({n: statistics.mean(v) for n, v in xs.items()}, {n: _std(v) for n, v in xs.items()},
+                out[task, kind] = ({n: statistics.mean(v) for n, v in xs.items()}, {n: std(v) for n, v in xs.items()},
                                    len(rs))
     return out
 
@@ -177,31 +196,15 @@ def noise_goal(curves) -> list[str]:
         if out else []
 
 
-# Two-sided 95 % critical values of Student's t: with 3 seeds a paired difference needs 4.3 standard errors.
-T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
-
-
 def _is_run(key, task, obs, kind) -> bool:
     return key == f"{task}/{obs}/{kind}" or key.startswith(f"{task}/{obs}/{kind}/seed")
 
 
-def _std(xs) -> float:
-    return statistics.stdev(xs) if len(xs) > 1 else 0.0
-
-
 def paired_difference(runs, task, obs):
-    """CDP minus DP over the seeds both ran (a seed gives both the same demonstrations and evaluation episodes,
-    so the difference is paired): (mean, standard error, seeds, seeds CDP is ahead in, verdict), in points."""
-    by_seed = {kind: {r.get("seed", 0): 100 * r["score"] for k, r in runs.items() if _is_run(k, task, obs, kind)}
+    """CDP minus DP over the seeds both ran (``_study.paired``), in points."""
+    by_seed = {kind: {r.get("seed", 0): r["score"] for k, r in runs.items() if _is_run(k, task, obs, kind)}
                for kind in ("cdp", "dp")}
-    both = sorted(set(by_seed["cdp"]) & set(by_seed["dp"]))
-    if len(both) < 2:
-        return None
-    ds = [by_seed["cdp"][s] - by_seed["dp"][s] for s in both]
-    m, se = statistics.mean(ds), _std(ds) / len(ds) ** 0.5
-    t = T95.get(len(ds) - 1, 1.96)
-    verdict = ("CDP ahead" if m > t * se else "DP ahead" if m < -t * se else "within the spread")
-    return m, se, both, sum(d > 0 for d in ds), verdict
+    return paired(by_seed["cdp"], by_seed["dp"])
 
 
 def report(runs, args, name):
@@ -220,7 +223,7 @@ def report(runs, args, name):
             r = rs[0]
             return f"{100 * r['score']:.0f} ({100 * min(r['evals']):.0f}-{100 * max(r['evals']):.0f})"
         xs = [100 * r["score"] for r in rs]
-        return f"{statistics.mean(xs):.0f} ± {_std(xs):.0f} ({', '.join(f'{x:.0f}' for x in xs)})"
+        return f"{statistics.mean(xs):.0f} ± {std(xs):.0f} ({', '.join(f'{x:.0f}' for x in xs)})"
 
     lines = ["# MetaWorld: CDP vs DP, CDP3 vs DP3 (CPU scale)\n", header(),
              f"- budget: {args.demos} expert demos per task, episodes of {args.max_steps} steps; model width 128, "

@@ -18,21 +18,22 @@ each score's binomial standard error. The RoboFactory settings of the paper (his
 images 64x64, clouds 128 points) are kept; the model and the steps are scaled to a 2-core CPU.
 Evaluation episodes run in ``--eval-envs`` parallel envs.
 
-Every finished run is written to ``results/robofactory_runs.json`` at once, so an interrupted
-command continues where it stopped (a run is keyed by study, task, obs, method, its settings,
-seed and steps). Writes ``results/robofactory.md`` and ``robofactory_*.png``.
+Every finished run is written to ``results/robofactory_runs.json`` at once, and a run's evaluations
+as they end (``_study.py``: the trainer's checkpoint at each, in the work folder), so an interrupted
+command continues where it stopped, mid-run too (a run is keyed by study, task, obs, method, its
+settings, seed and steps). Writes ``results/robofactory.md`` and ``robofactory_*.png``.
 """
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import time
 from pathlib import Path
 
 import torch
 
 from _common import RESULTS, header, set_threads
+from _study import Partial, Record, TrainerFactory, binomial_se, mean_std, median_or, print_left, run_plan
+from _study import train_evaluating
 from cdp.envs import default_max_steps, eval_max_steps
 
 TASKS = ("lift-barrier", "place-food")
@@ -165,37 +166,44 @@ def _evaluate(policy, task, obs, points, seed, args, **degrade):
     return {"success": r["success_rate"], "episodes": r["episodes"], "seconds": round(time.time() - t0, 1)}
 
 
+def run_folder(study, task, obs, points, kind, seed, args, changes=None) -> Path:
+    """One folder a run (its checkpoint and its partial file): the ablations' settings are in the name, so no
+    run overwrites another's checkpoint."""
+    changed = "".join(f"-{c}" for c in _changes(changes or {}))
+    return args.work / "runs" / (f"{study}-{task}-{obs}{points if obs == 'point_cloud' else ''}-{kind}-{seed}"
+                                 f"-T{episode_cap(task, args)}{changed}")
+
+
 def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None, degraded=False) -> dict:
     """One run: train on the seed's demonstrations, evaluate at ``args.evals`` checkpoints (and, for the
-    degraded study, the last checkpoint under each degradation)."""
+    degraded study, the last checkpoint under each degradation); each evaluation kept as it ends."""
     from cdp.cli import _build_policy
-    from cdp.train import Trainer, TrainConfig
+    from cdp.train import TrainConfig
 
     ds = dataset(task, obs, points, seed, args)
-    policy = _build_policy(ds, model_config(kind, args, **(changes or {})), kind, seed=seed)
     tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
                        ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
-    # one folder a run: the ablations' settings are in the name, so no run overwrites another's checkpoint
-    changed = "".join(f"-{c}" for c in _changes(changes or {}))
-    run_dir = args.work / "runs" / (f"{study}-{task}-{obs}{points if obs == 'point_cloud' else ''}-{kind}-{seed}"
-                                    f"-T{episode_cap(task, args)}{changed}")
-    trainer = Trainer(policy, ds, tcfg, run_dir, progress=False, overwrite=True)
-    evals, train_s = [], 0.0
-    for k in range(1, args.evals + 1):
-        t0 = time.time()
-        trainer.fit(steps=args.steps * k // args.evals - trainer.step)
-        train_s += time.time() - t0
-        evals.append(_evaluate(trainer.ema.model, task, obs, points, seed, args))
+    run_dir = run_folder(study, task, obs, points, kind, seed, args, changes)
+    part = Partial(run_dir.with_name(run_dir.name + ".partial.json"))
+    factory = TrainerFactory(lambda: _build_policy(ds, model_config(kind, args, **(changes or {})), kind, seed=seed),
+                             ds, tcfg, run_dir)
+    trainer, evals = train_evaluating(factory, args.steps, args.evals,
+                                      lambda p: _evaluate(p, task, obs, points, seed, args), part)
     out = {"study": study, "task": task, "obs": obs, "points": points, "kind": kind, "seed": seed, "steps": args.steps,
            "max_steps": episode_cap(task, args),
-           "changes": changes or {}, "evals": evals, "score": sum(e["success"] for e in evals) / len(evals),
-           "train_seconds": round(train_s), "final_loss": sum(trainer.history[-50:]) / max(1, len(trainer.history[-50:])),
+           "changes": changes or {}, "evals": list(evals), "score": sum(e["success"] for e in evals) / len(evals),
+           "train_seconds": round(trainer.train_seconds),
+           "final_loss": sum(trainer.history[-50:]) / max(1, len(trainer.history[-50:])),
            "demos": ds.n_episodes, "frames": len(ds)}
     out["eval_envs"] = args.eval_envs
     if degraded:
         # "clean" is the last checkpoint's evaluation already: the same policy on the same episodes.
-        out["degraded"] = {name: evals[-1] if not d else _evaluate(trainer.ema.model, task, obs, points, seed, args, **d)
-                           for name, d in DEGRADATIONS}
+        kept = part.data.setdefault("degraded", {})
+        for name, d in DEGRADATIONS:
+            if name not in kept:
+                kept[name] = evals[-1] if not d else _evaluate(trainer.ema.model, task, obs, points, seed, args, **d)
+                part.keep()
+        out["degraded"] = {name: kept[name] for name, _ in DEGRADATIONS}
     return out
 
 
@@ -208,7 +216,7 @@ def _changes(changes: dict) -> list[str]:
 
 def _key(r) -> str:
     changes = ",".join(_changes(r["changes"]))
-    # Runs of session 5 have no max_steps: they used 200-step episodes, short of the tasks' caps, in 2 envs.
+    # Runs recorded before 2026-12-06 have no max_steps: they used 200-step episodes, short of the tasks' caps, in 2 envs.
     # The number of evaluation envs is in the key because it changes which episodes a seed evaluates.
     return (f"{r['study']}/{r['task']}/{r['obs']}{r['points']}/{r['kind']}/{changes}/seed{r['seed']}/steps{r['steps']}"
             f"/T{r.get('max_steps', 200)}/E{r.get('eval_envs', 2)}")
@@ -251,7 +259,7 @@ def _plan(args):
     return plan
 
 
-# What a run costs when none of its kind is recorded yet (session 7, this 2-core VM, default budget): training
+# What a run costs when none of its kind is recorded yet (measured on a 2-core VM, default budget): training
 # seconds by (obs, method), evaluation episodes a minute by obs, and seconds a demonstration episode.
 DEFAULT_COST = {"train": {("point_cloud", "cdp"): 400, ("point_cloud", "dp"): 70, ("pixels", "cdp"): 1300,
                           ("pixels", "dp"): 200},
@@ -266,8 +274,8 @@ def estimate(plan, runs: dict, args) -> tuple[int, float]:
         if _planned_key(study, task, obs, points, kind, seed, changes, args) in runs:
             continue
         left += 1
-        same = sorted(r["train_seconds"] for r in done if (r["obs"], r["kind"]) == (obs, kind))
-        train = same[len(same) // 2] if same else DEFAULT_COST["train"][(obs, kind)]
+        train = median_or([r["train_seconds"] for r in done if (r["obs"], r["kind"]) == (obs, kind)],
+                          DEFAULT_COST["train"][(obs, kind)])
         evals = [e for r in done if r["obs"] == obs for e in r["evals"]]
         rate = (60 * sum(e["episodes"] for e in evals) / sum(e["seconds"] for e in evals) if evals
                 else DEFAULT_COST["episodes_per_min"][obs])
@@ -278,16 +286,6 @@ def estimate(plan, runs: dict, args) -> tuple[int, float]:
             datasets.add(path)
             seconds += args.demos * DEFAULT_COST["demo_s"] * demo_cap(task, args) / 250
     return left, seconds / 3600
-
-
-def _stats(xs):
-    mean = sum(xs) / len(xs)
-    sd = math.sqrt(sum((x - mean) ** 2 for x in xs) / (len(xs) - 1)) if len(xs) > 1 else 0.0
-    return mean, sd
-
-
-def _se(p, n):
-    return 100 * math.sqrt(max(p * (1 - p), 1e-12) / max(n, 1))
 
 
 def report(runs: dict, args, name: str = "robofactory") -> str:
@@ -330,8 +328,8 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
                     continue
                 xs = [100 * r["score"] for r in cell]
                 n = sum(e["episodes"] for e in cell[0]["evals"])
-                m, sd = _stats(xs)
-                per = ", ".join(f"{x:.0f} (±{_se(x / 100, n):.0f})" for x in xs)
+                m, sd = mean_std(xs)
+                per = ", ".join(f"{x:.0f} (±{binomial_se(x / 100, n):.0f})" for x in xs)
                 spread = f"{sd:.1f}" if len(xs) > 1 else "-"  # one seed has no spread, not a spread of 0
                 lines.append(f"| {task} | {label} | {per} | {m:.1f} | {spread} | {PAPER_TABLE[(task, obs, kind)]} |")
         lines.append("")
@@ -341,7 +339,7 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
         seeds = {kind: sorted(r["seed"] for r in deg if r["kind"] == kind) for kind in ("cdp", "dp")}
         lines += ["## Degraded observations (Fig. 4a): trained on clean 64-point clouds, evaluated degraded\n",
                   f"Seeds: CDP3 {seeds['cdp']}, DP3 {seeds['dp']}; each point is the last checkpoint's "
-                  f"{args.episodes} episodes a seed (binomial SE up to {_se(0.5, args.episodes):.0f} points).\n",
+                  f"{args.episodes} episodes a seed (binomial SE up to {binomial_se(0.5, args.episodes):.0f} points).\n",
                   "| degradation | CDP3 success % (mean ± std over seeds) | DP3 | CDP3 / its clean | DP3 / its clean |",
                   "|---|---|---|---|---|"]
         curves = {}
@@ -349,7 +347,7 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
             for label, _ in DEGRADATIONS:
                 xs = [100 * r["degraded"][label]["success"] for r in deg if r["kind"] == kind]
                 if xs:
-                    curves.setdefault(kind, []).append(_stats(xs))
+                    curves.setdefault(kind, []).append(mean_std(xs))
         for i, (label, _) in enumerate(DEGRADATIONS):
             cells = []
             for kind in ("cdp", "dp"):
@@ -395,13 +393,13 @@ def report(runs: dict, args, name: str = "robofactory") -> str:
                     continue
                 n = sum(e["episodes"] for e in cell[0]["evals"])
                 xs = [100 * r["score"] for r in cell]
-                lines.append(f"| {title} | {label} | {', '.join(f'{x:.0f} (±{_se(x / 100, n):.0f})' for x in xs)} "
+                lines.append(f"| {title} | {label} | {', '.join(f'{x:.0f} (±{binomial_se(x / 100, n):.0f})' for x in xs)} "
                              f"| {paper} |")
-                groups.setdefault(title, []).append((label, sum(xs) / len(xs), _se(sum(xs) / len(xs) / 100, n * len(xs)), paper))
+                groups.setdefault(title, []).append((label, sum(xs) / len(xs), binomial_se(sum(xs) / len(xs) / 100, n * len(xs)), paper))
         for r in sorted(ref, key=lambda r: r["seed"]):
             n = sum(e["episodes"] for e in r["evals"])
             lines.append(f"| reference (Table 1) | history noise 1/2, seed {r['seed']} | {100 * r['score']:.0f} "
-                         f"(±{_se(r['score'], n):.0f}) | - |")
+                         f"(±{binomial_se(r['score'], n):.0f}) | - |")
         lines.append("")
         fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups), 3.2), sharey=True, squeeze=False)
         for ax, (title, pts) in zip(axes[0], groups.items()):
@@ -474,9 +472,9 @@ def main():
         args.work = args.work.parent / "robofactory_quick"
     set_threads(2)
     name = "robofactory_quick" if args.quick else "robofactory"
-    record = RESULTS / f"{name}_runs.json"
     # keyed anew: a record written before a key's format changed still finds its runs
-    runs = {_key(r): r for r in json.loads(record.read_text()).values()} if record.exists() else {}
+    record = Record(RESULTS / f"{name}_runs.json", rekey=_key)
+    runs = record.read()
     if args.command == "calibrate":
         args.seeds = args.seeds[:1]
         for obs in ("point_cloud", "pixels"):
@@ -488,20 +486,16 @@ def main():
         return
     if args.dry_run:
         left, hours = estimate(_plan(args), runs, args)
-        print(f"{args.command}: {left} of {len(_plan(args))} runs left, about {hours:.1f} h here "
-              "(from the recorded runs' costs at this budget)")
-        return
+        return print_left(args.command, left, len(_plan(args)), hours)
     if args.command != "report":
-        for study, task, obs, points, kind, seed, changes, degraded in _plan(args):
-            if _planned_key(study, task, obs, points, kind, seed, changes, args) in runs:
-                continue
-            r = train_and_evaluate(study, task, obs, points, kind, seed, args, changes, degraded)
-            runs[_key(r)] = r
-            RESULTS.mkdir(parents=True, exist_ok=True)
-            tmp = record.with_suffix(".tmp")
-            tmp.write_text(json.dumps(runs, indent=1))
-            tmp.replace(record)  # atomic: a killed run never leaves half a record
-            print(_key(r), f"score {r['score']:.2f}", flush=True)
+        def folder(q):
+            study, task, obs, points, kind, seed, changes, _ = q
+            return run_folder(study, task, obs, points, kind, seed, args, changes)
+
+        runs = run_plan(_plan(args), record, lambda q: _planned_key(*q[:7], args),
+                        lambda q: train_and_evaluate(*q[:6], args, *q[6:]),
+                        said=lambda key, r: f"score {r['score']:.2f}",
+                        recorded=lambda q: Partial(folder(q).with_name(folder(q).name + ".partial.json")).done())
     report(runs, args, name)
 
 if __name__ == "__main__":

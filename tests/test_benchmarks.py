@@ -383,30 +383,81 @@ def test_history_study_report_pairs_seeds_and_names_the_surviving_degradation(tm
     assert sorted({(q[2], q[5]) for q in rf}) == [("lift-barrier", 1500)] and len(rf) == 6
 
 
-def test_history_study_commands_for_other_seeds_add_to_the_record_on_disk(tmp_path, monkeypatch):
+def test_study_commands_for_other_seeds_add_to_the_record_on_disk(tmp_path, monkeypatch):
     """Commands for other seeds side by side: each adds its runs to the record as it is on disk, under a lock,
-    so none drops the runs another recorded after it started."""
+    so none drops the runs another recorded after it started (the study runner every study script uses)."""
     import json
     import threading
 
     monkeypatch.syspath_prepend(str(BENCH))
-    import history_study as hs
+    from _study import Record
 
-    monkeypatch.setattr(hs, "RESULTS", tmp_path)
-    record = tmp_path / "study_runs.json"
-    hs.add_run(record, "degraded/metaworld/reach/cdp/seed0/steps800", {"seed": 0})
-    hs.add_run(record, "degraded/metaworld/reach/cdp/seed1/steps800", {"seed": 1})
-    with hs.locked(record) as runs:
+    record = Record(tmp_path / "study_runs.json")
+    record.add("degraded/metaworld/reach/cdp/seed0/steps800", {"seed": 0})
+    record.add("degraded/metaworld/reach/cdp/seed1/steps800", {"seed": 1})
+    with record.locked() as runs:
         assert sorted(r["seed"] for r in runs.values()) == [0, 1]
     # The lock excludes another writer (flock: each open() of the lock file is its own holder, threads too).
-    writer = threading.Thread(target=hs.add_run, args=(record, "degraded/metaworld/reach/dp/seed0/steps800",
-                                                       {"seed": 2}))
-    with hs.locked(record):
+    writer = threading.Thread(target=record.add, args=("degraded/metaworld/reach/dp/seed0/steps800", {"seed": 2}))
+    with record.locked():
         writer.start()
         writer.join(timeout=1.0)
         assert writer.is_alive(), "the second writer did not wait for the lock"
-        assert len(json.loads(record.read_text())) == 2
+        assert len(json.loads(record.path.read_text())) == 2
     writer.join(timeout=60)
     assert not writer.is_alive()
-    with hs.locked(record) as runs:
+    with record.locked() as runs:
         assert sorted(r["seed"] for r in runs.values()) == [0, 1, 2]
+    rekeyed = Record(record.path, rekey=lambda r: f"seed{r['seed']}")  # a key format that grew
+    assert sorted(rekeyed.read()) == ["seed0", "seed1", "seed2"]
+
+
+def test_study_runs_resume_from_their_last_evaluation(reach_data, tmp_path, monkeypatch):
+    """A run cut off after its first of three evaluations continues from that evaluation's checkpoint: the
+    evaluation kept is not redone, training is not redone, and the run ends with the weights and evaluations an
+    uninterrupted one has. A checkpoint no kept evaluation explains starts the run over."""
+    monkeypatch.syspath_prepend(str(BENCH))
+    from _study import Partial, TrainerFactory, train_evaluating
+
+    from cdp.cli import _build_policy
+    from cdp.data import DemoDataset
+    from cdp.train import TrainConfig
+
+    ds = DemoDataset.load(reach_data)
+    model = dict(d_model=32, n_layers=1, history=8, n_valid=4, n_redundant=0, chunk=4, cyclic_period=16)
+    config = TrainConfig(steps=6, batch_size=8, warmup_steps=2, log_every=1, checkpoint_every=6, seed=3)
+    calls = []
+
+    def evaluate(policy):  # a stand-in that depends on the weights, and counts its calls
+        calls.append(1)
+        return {"weights": float(sum(p.double().sum() for p in policy.parameters()))}
+
+    def factory(folder):
+        return TrainerFactory(lambda: _build_policy(ds, dict(model), "cdp", seed=3), ds, config, tmp_path / folder)
+
+    whole, evals = train_evaluating(factory("whole"), 6, 3, evaluate, Partial(tmp_path / "whole.json"))
+    assert len(evals) == 3 and len(calls) == 3 and whole.step == 6
+
+    class Stop(Exception):
+        pass
+
+    def stops_at_the_second(policy):
+        if len(calls) == 4:
+            raise Stop
+        return evaluate(policy)
+
+    part = Partial(tmp_path / "cut.json")
+    with pytest.raises(Stop):
+        train_evaluating(factory("cut"), 6, 3, stops_at_the_second, part)
+    assert len(Partial(tmp_path / "cut.json").data["evals"]) == 1  # the first evaluation was kept
+    calls.clear()
+    resumed, again = train_evaluating(factory("cut"), 6, 3, evaluate, Partial(tmp_path / "cut.json"))
+    assert len(calls) == 2, "the kept evaluation was redone"
+    assert again == evals, "the resumed run's evaluations differ from the uninterrupted run's"
+    import torch
+    for a, b in zip(whole.ema.model.parameters(), resumed.ema.model.parameters()):
+        assert torch.equal(a, b)
+    # Evaluations lost (no partial file) beside a checkpoint: the run starts over, and still ends the same.
+    calls.clear()
+    over, fresh = train_evaluating(factory("cut"), 6, 3, evaluate, Partial(tmp_path / "gone.json"))
+    assert len(calls) == 3 and fresh == evals
