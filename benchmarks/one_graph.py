@@ -123,7 +123,7 @@ def main():
              "bfloat16 under autocast with the GEMMs autotuned)\n",
              f"- median (min) of {rounds} alternating rounds of {iters} calls; max |diff| = largest difference of "
              "the normalised actions from the eager float32 sampler's on the same noise; the official code: "
-             "55 ms eager float32 on an Intel Xeon with AMX (an earlier session's measurement)\n",
+             "55 ms eager float32 on an Intel Xeon with AMX (measured 2026-12-15)\n",
              "| variant | ms per AR step | min | compile s | max abs diff vs eager fp32 |", "|---|---|---|---|---|"]
     bad = []
     for label, (run, out, compile_s, dt_name) in variants.items():

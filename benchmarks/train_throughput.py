@@ -8,7 +8,7 @@ compile=)``). Beside the steps, measured in the same run:
 
 - the matmul bounds: the step's transformer matmul FLOPs (forward x 3 for forward + backward) at the
   rate of a 1024-cube matmul, in float32 and bfloat16;
-- the attention the bf16 step used before session 7 (CPU flash attention in float32), compiled and
+- the attention the bf16 step used before 2026-12-15 (CPU flash attention in float32), compiled and
   timed in alternating rounds with today's written-out attention;
 - where a compiled bf16 step's time goes (torch.profiler, grouped: matmuls, attention, Inductor's fused
   kernels, optimiser, the rest);
@@ -57,7 +57,7 @@ def gemm_rate(dtype, n=1024) -> float:
 
 
 def flash_float32_attention(q, k, v, mask=None, dropout_p=0.0):
-    """The bf16 training attention before session 7: CPU flash attention on float32 copies."""
+    """The bf16 training attention before 2026-12-15: CPU flash attention on float32 copies."""
     if q.dtype == torch.bfloat16 and q.device.type == "cpu" and torch.is_grad_enabled():
         with torch.autocast("cpu", enabled=False):
             y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask, dropout_p=dropout_p)

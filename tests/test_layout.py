@@ -16,7 +16,7 @@ FLOORS = [
     ("cdp.data",),
     ("cdp.policy",),
     ("cdp.actor",),
-    ("cdp.export", "cdp.evaluate", "cdp.diagnose"),
+    ("cdp.export", "cdp.evaluate", "cdp.diagnose", "cdp.runner"),
     ("cdp.train",),
     ("cdp.cli", "cdp.__main__", "cdp"),
 ]
@@ -95,7 +95,7 @@ def test_no_import_circle():
 
 
 @pytest.mark.parametrize("path, names", [
-    ("cdp", ["CDPConfig", "CausalDiffusionPolicy", "CDPActor", "export_policy"]),
+    ("cdp", ["CDPConfig", "CausalDiffusionPolicy", "CDPActor", "PolicyRunner", "export_policy"]),
     ("cdp.modules", ["DiffusionSampler", "NoiseSchedule", "busy_core", "choose_threads", "initial_noise",
                      "steady_ar_step", "CausalActionTransformer", "StateEncoder"]),
     ("cdp.modules.diffusion", ["DiffusionSampler", "NoiseSchedule", "busy_core", "choose_threads", "initial_noise",

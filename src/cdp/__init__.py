@@ -20,7 +20,11 @@ def __getattr__(name):
         from .export import export_policy
 
         return export_policy
+    if name == "PolicyRunner":
+        from .runner import PolicyRunner
+
+        return PolicyRunner
     raise AttributeError(f"module 'cdp' has no attribute {name!r}")
 
 
-__all__ = ["CDPConfig", "CausalDiffusionPolicy", "CDPActor", "export_policy", "__version__"]
+__all__ = ["CDPConfig", "CausalDiffusionPolicy", "CDPActor", "PolicyRunner", "export_policy", "__version__"]

@@ -136,6 +136,26 @@ class CausalDiffusionPolicy(TensorDictSequential):
         dims = {ACTION: action_dim, **{k: self.obs_shapes[k][0] for k in self.state_keys}}
         self.normalizer = Normalizer([ACTION, *self.state_keys], dims)
         self.out_keys = [*self.out_keys, ACTION_CHUNK]  # written by forward, after the sampler
+        self._check_encoder_width(tokens)
+
+    def _check_encoder_width(self, tokens_key) -> None:
+        """Run the encoder once on zeros: its tokens must be ``[T_mem, d_model]`` (else the first forward fails
+        deep in the sampler with torch's "expanded size" error)."""
+        encoder = self.encoder
+        was_training = encoder.training
+        with torch.no_grad(), torch.random.fork_rng(devices=[]):  # a dry run: no gradient, no RNG consumed
+            encoder.eval()
+            try:
+                out = encoder(self.example_observation(1)).get(tokens_key)
+            finally:
+                encoder.train(was_training)
+        width, d_model = out.shape[-1], self.config.d_model
+        if out.dim() < 3 or width != d_model:
+            # A plain TensorDictModule is named by the module it wraps; cdp's encoders by their own class.
+            inner = encoder.module if type(encoder) is TensorDictModule else encoder
+            raise ValueError(f"the encoder {type(inner).__name__} writes {tokens_key!r} of shape {list(out.shape)} "
+                             f"(batch 1): tokens {width} wide, but the sampler's d_model is {d_model}; build the "
+                             f"encoder with width {d_model} (or CDPConfig(d_model={width}))")
 
     # -- parts ---------------------------------------------------------------
     @property
