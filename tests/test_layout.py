@@ -11,7 +11,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "cdp"
 # Lowest first. A module may import modules of its own floor or a lower one, never a higher one, not even
 # lazily inside a function (what a lower floor needs of a higher one, the higher one hands it).
 FLOORS = [
-    ("cdp.config", "cdp.folders", "cdp.normalizer", "cdp.runtime", "cdp.inference"),
+    ("cdp.config", "cdp.folders", "cdp.normalizer", "cdp.runtime", "cdp.inference", "cdp.pretrained"),
     ("cdp.modules", "cdp.envs"),
     ("cdp.data",),
     ("cdp.policy",),

@@ -658,6 +658,17 @@ def cmd_history_use(args):
     return result
 
 
+def cmd_export_pretrained(args):
+    """A checkpoint's policy (a training checkpoint's EMA weights) as ``config.json`` + ``model.safetensors``."""
+    from .policy import CausalDiffusionPolicy
+
+    if not Path(args.checkpoint).exists():
+        raise CLIError(f"--checkpoint {args.checkpoint} does not exist")
+    folder = CausalDiffusionPolicy.load(args.checkpoint).save_pretrained(args.out)
+    print(f"wrote {folder}: load it with CausalDiffusionPolicy.from_pretrained({str(folder)!r})")
+    return folder
+
+
 def cmd_export(args):
     """A checkpoint's encoder and cached AR step as programs that run with torch alone (see cdp.export)."""
     from .export import export_policy
@@ -797,6 +808,11 @@ def _parser():
     x.add_argument("--aot", action="store_true", help="also compile with AOTInductor (minutes)")
     x.add_argument("--device", help="the device the programs run on (default cpu)")
 
+    e = sub.add_parser("export-pretrained", help="a checkpoint as a pretrained folder: config.json + "
+                       "model.safetensors (its EMA weights), loaded by CausalDiffusionPolicy.from_pretrained")
+    e.add_argument("--checkpoint", required=True, type=Path, help="a run's checkpoint.pt (or a policy.save file)")
+    e.add_argument("--out", required=True, type=Path, help="the folder (refused if its config.json is not cdp's)")
+
     q = sub.add_parser("quickstart", help="demos -> train -> eval on MetaWorld reach, in minutes on a CPU")
     q.add_argument("--out", default="outputs/quickstart", type=Path, help="its data, run and results folder")
     q.add_argument("--policy", default="cdp", choices=("cdp", "dp"), help="dp: the Diffusion Policy baseline")
@@ -819,7 +835,8 @@ def main(argv=None) -> int:
 
     try:
         {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "import": cmd_import,
-         "history-use": cmd_history_use, "export": cmd_export, "quickstart": cmd_quickstart}[args.command](args)
+         "history-use": cmd_history_use, "export": cmd_export, "export-pretrained": cmd_export_pretrained,
+         "quickstart": cmd_quickstart}[args.command](args)
     except (CLIError, DatasetError, ValueError, KeyError, RuntimeError, FloatingPointError, OSError, ImportError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         if isinstance(err, KeyError) and isinstance(message, str) and message.isidentifier():

@@ -441,6 +441,40 @@ class CausalDiffusionPolicy(TensorDictSequential):
             kept[name] = build_part(described, f"{source}: {where}")
             blocks[i] = CausalActionBlock(**kept)
 
+    def save_pretrained(self, folder) -> Path:
+        """Write ``config.json`` (config, specs, encoder recipe, composition, normaliser statistics) and
+        ``model.safetensors`` (the weights alone) to ``folder``: the layout hub models use, read back without
+        pickles by :meth:`from_pretrained` (see :mod:`cdp.pretrained`). Returns the folder.
+
+        Example:
+            >>> import tempfile, torch
+            >>> from torchrl.data import Bounded, Composite, Unbounded
+            >>> from cdp import CDPConfig, CausalDiffusionPolicy
+            >>> cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1)
+            >>> policy = CausalDiffusionPolicy.from_specs(
+            ...     Composite(observation=Unbounded(shape=(2, 5))), Bounded(-1, 1, shape=(3,)), cfg)
+            >>> folder = policy.save_pretrained(tempfile.mkdtemp())
+            >>> sorted(p.name for p in folder.iterdir())
+            ['config.json', 'model.safetensors']
+            >>> CausalDiffusionPolicy.from_pretrained(folder).training
+            False
+        """
+        from .pretrained import save_pretrained
+
+        return save_pretrained(self, folder)
+
+    @classmethod
+    def from_pretrained(cls, folder, map_location="cpu") -> "CausalDiffusionPolicy":
+        """The policy :meth:`save_pretrained` wrote to ``folder``, in eval mode; nothing read can run code."""
+        from .pretrained import check_normalizer, read_pretrained
+
+        config, weights = read_pretrained(folder, map_location)
+        payload = {**config["policy"], "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+                   "state_dict": weights}
+        policy = cls.from_payload(payload, source=str(folder))
+        check_normalizer(policy, config, folder)
+        return policy.to(map_location).eval()
+
     @classmethod
     def load(cls, path, config: CDPConfig | None = None, encoder=None, map_location="cpu") -> "CausalDiffusionPolicy":
         """Load a policy saved by :meth:`save` (or a training checkpoint).

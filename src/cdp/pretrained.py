@@ -1,0 +1,136 @@
+"""Pretrained folders: ``config.json`` and ``model.safetensors``, the layout hub models use, loadable without pickles.
+
+``config.json`` holds everything but the weights as JSON: the :class:`~cdp.CDPConfig`, the
+action dimension, the observation keys and frame shapes, the encoder's recipe and the
+composition (as a checkpoint records them), the normaliser's statistics (readable; the
+weights file's copy is the one loaded, and the two must agree), and the SHA-256 of
+``model.safetensors``. ``model.safetensors`` holds the weights alone (a training
+checkpoint's EMA weights). Neither file can run code when read: JSON and safetensors
+have no pickles.
+
+The weights are written first and ``config.json`` last, each by a rename, so a write cut
+off half-way leaves a folder whose checksum does not match, refused on load with one
+line, never a policy with mismatched parts. Only those two files are written; a folder
+whose ``config.json`` is not cdp's is refused.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+__all__ = ["FORMAT", "check_normalizer", "read_pretrained", "save_pretrained"]
+
+FORMAT = "cdp.pretrained"
+VERSION = 1
+CONFIG = "config.json"
+WEIGHTS = "model.safetensors"
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _replace(path: Path, write) -> None:
+    """``write(tmp_path)``, then rename it onto ``path`` (fsynced): the old file stays until the new one is whole."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".cdp-tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _normalizer_stats(policy) -> dict:
+    from .normalizer import key_name
+
+    out = {}
+    for key in policy.normalizer.keys:
+        centre, scale = policy.normalizer._buffers_of(key)
+        out[key_name(key)] = {"centre": centre.tolist(), "scale": scale.tolist(), "mode": "min-max"}
+    return out
+
+
+def save_pretrained(policy, folder) -> Path:
+    """Write ``policy`` to ``folder`` as ``config.json`` + ``model.safetensors``; returns the folder."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise FileExistsError(f"save_pretrained: {folder} is a file, not a folder")
+    config_path = folder / CONFIG
+    if config_path.exists():
+        try:
+            theirs = json.loads(config_path.read_text()).get("format")
+        except (ValueError, AttributeError):
+            theirs = None
+        if theirs != FORMAT:
+            raise FileExistsError(f"save_pretrained: {config_path} is not a cdp pretrained config (format "
+                                  f"{theirs!r}); choose another folder, cdp does not write over it")
+    folder.mkdir(parents=True, exist_ok=True)
+    payload = policy.payload()
+    # safetensors stores each tensor's own storage: contiguous copies (the transformer keeps its Linear weights
+    # as transposed views) with no memory shared between entries.
+    weights = {k: v.detach().cpu().contiguous().clone() for k, v in payload.pop("state_dict").items()}
+    _replace(folder / WEIGHTS, lambda tmp: save_file(weights, tmp, metadata={"format": "pt", "cdp": FORMAT}))
+    config = {"format": FORMAT, "version": VERSION, "policy": payload, "normalizer": _normalizer_stats(policy),
+              "weights": {"file": WEIGHTS, "sha256": _sha256(folder / WEIGHTS)}}
+    text = json.dumps(config, indent=1)
+    _replace(config_path, lambda tmp: Path(tmp).write_text(text))
+    return folder
+
+
+def read_pretrained(folder, map_location="cpu") -> tuple[dict, dict]:
+    """``(the policy's payload without its weights, the weights)`` of a :func:`save_pretrained` folder, checked:
+    the format, the version and the weights' checksum. The policy class builds the policy from them."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    config_path, weights_path = folder / CONFIG, folder / WEIGHTS
+    for path in (config_path, weights_path):
+        if not path.is_file():
+            raise FileNotFoundError(f"from_pretrained: {path} is missing; is {folder} a save_pretrained folder?")
+    try:
+        config = json.loads(config_path.read_text())
+    except ValueError as err:
+        raise ValueError(f"from_pretrained: {config_path} is not valid JSON ({err})") from None
+    if not isinstance(config, dict) or config.get("format") != FORMAT:
+        raise ValueError(f"from_pretrained: {config_path} is not a cdp pretrained config (no format {FORMAT!r})")
+    if config.get("version") != VERSION:
+        raise ValueError(f"from_pretrained: {config_path} is version {config.get('version')!r}; this cdp reads "
+                         f"version {VERSION}")
+    recorded = (config.get("weights") or {}).get("sha256")
+    if recorded != _sha256(weights_path):
+        raise ValueError(f"from_pretrained: {weights_path} does not match the checksum {config_path} records (a "
+                         "write cut off, or an edited file): save the folder again")
+    try:
+        weights = load_file(str(weights_path), device=str(map_location))
+    except (SafetensorError, OSError) as err:
+        raise ValueError(f"from_pretrained: {weights_path} is not a readable safetensors file ({err})") from None
+    if not isinstance(config.get("policy"), dict):
+        raise ValueError(f"from_pretrained: {config_path} has no 'policy' settings")
+    return config, weights
+
+
+def check_normalizer(policy, config: dict, folder) -> None:
+    """The normaliser statistics ``config.json`` shows must be the ones the weights file loaded."""
+    stats = _normalizer_stats(policy)
+    for key, recorded in (config.get("normalizer") or {}).items():
+        if key not in stats or any(not torch.allclose(torch.tensor(recorded[f]), torch.tensor(stats[key][f]))
+                                   for f in ("centre", "scale")):
+            raise ValueError(f"from_pretrained: {Path(folder) / CONFIG}'s normaliser statistics for {key!r} differ "
+                             f"from {Path(folder) / WEIGHTS}'s")
