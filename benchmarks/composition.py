@@ -112,7 +112,12 @@ def main():
     p.add_argument("--name", default="composition", help="results/<name>.md and .png")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--rounds", type=int, default=12)
+    p.add_argument("--only", nargs="*", default=None, metavar="TEXT",
+                   help="only the rows whose setting contains one of these texts (e.g. 'float32, optimize_for_inference')")
     args = p.parse_args()
+
+    def wanted(name):
+        return args.only is None or any(text in name for text in args.only)
     import cdp
 
     ref = import_ref(args.ref)
@@ -123,18 +128,24 @@ def main():
     settings = [("CDP L=20 cached", 1, 20, dtype, compiled) for dtype, compiled in modes]
     settings += [("DP L=0", 1, 0, dtype, compiled) for dtype, compiled in modes]
     for name, B, L, dtype, compiled in settings:
+        if not wanted(f"{name}, {str(dtype)[6:]}{', optimize_for_inference' if compiled else ''}, batch {B}"):
+            continue
         old = sample_call(ref, B, L, dtype, compiled, True, size)
         new = sample_call(cdp, B, L, dtype, compiled, True, size)
         rows.append((f"{name}, {str(dtype)[6:]}{', optimize_for_inference' if compiled else ''}, batch {B}",
                      *interleaved(old, new, rounds, iters)))
         print(rows[-1], flush=True)
     for cached in (True, False):
+        if not wanted(f"CDP L=64 {'cached' if cached else 'uncached'}, float32, batch 16"):
+            continue
         old, new = (sample_call(pkg, 16, 64, torch.float32, False, cached, size) for pkg in (ref, cdp))
         rows.append((f"CDP L=64 {'cached' if cached else 'uncached'}, float32, batch 16",
                      *interleaved(old, new, rounds, max(2, iters // 4))))
         print(rows[-1], flush=True)
-    old, new = train_call(ref, 16, size), train_call(cdp, 16, size)
-    rows.append(("training step (loss + backward), float32, batch 16", *interleaved(old, new, rounds, max(2, iters // 4))))
+    if wanted("training step (loss + backward), float32, batch 16"):
+        old, new = train_call(ref, 16, size), train_call(cdp, 16, size)
+        rows.append(("training step (loss + backward), float32, batch 16",
+                     *interleaved(old, new, rounds, max(2, iters // 4))))
     lines = ["# The composed blocks against a reference commit (same process, alternating rounds)\n", header(),
              f"- reference: commit `{args.ref}` ({args.label})\n",
              f"- width {size['d_model']}, {size['n_layers']} layers, 4 heads, 8 + 4 targets, 10 DDIM steps; "
