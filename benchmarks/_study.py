@@ -23,17 +23,11 @@ import math
 import statistics
 from pathlib import Path
 
+from cdp.folders import write_json_atomic
+
 # Two-sided 95 % critical values of Student's t by degrees of freedom: with 3 seeds a paired difference needs
 # 4.3 standard errors.
 T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
-
-
-def write_json_atomic(path: Path, value, indent: int = 1):
-    """``value`` as JSON at ``path``, by a rename: a killed write never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(value, indent=indent))
-    tmp.replace(path)
 
 
 class Record:
@@ -81,6 +75,7 @@ class Partial:
         self.data = json.loads(self.path.read_text()) if self.path.exists() else {}
 
     def keep(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.path, self.data)
 
     def done(self):

@@ -100,3 +100,21 @@ def test_cdp_export_pretrained_writes_a_checkpoints_policy(tmp_path, capsys):
     torch.testing.assert_close(_actions(CausalDiffusionPolicy.from_pretrained(tmp_path / "hf")), _actions(policy))
     assert cli(["export-pretrained", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "x")]) == 2
     assert "--checkpoint" in capsys.readouterr().err
+
+
+def test_a_second_writer_on_the_same_folder_is_refused_while_one_writes(tmp_path):
+    import os
+
+    from cdp.folders import FolderError
+
+    policy = _policy()
+    folder = tmp_path / "p"
+    lock = tmp_path / ".p.cdp-lock"  # what another process's save holds while it writes (a live pid: our parent)
+    lock.write_text(json.dumps({"pid": os.getppid(), "host": os.uname().nodename, "since": "now"}))
+    with pytest.raises(FolderError, match="in use by another cdp process"):
+        policy.save_pretrained(folder)
+    assert not folder.exists()
+    lock.unlink()
+    policy.save_pretrained(folder)
+    assert not lock.exists(), "the lock is released after a save"
+    CausalDiffusionPolicy.from_pretrained(folder)

@@ -37,14 +37,15 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    """JSON to a temporary file beside ``path``, then renamed over it (never half written)."""
+def write_atomic(path: Path, write) -> None:
+    """``write(tmp)`` a temporary file beside ``path`` (by its name), fsync it, then rename it over ``path``: the
+    old file stays until the new one is whole, and a failed write leaves nothing behind."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, default=str)
-            f.flush()
+        write(tmp)
+        with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
         fsync_dir(path.parent)
@@ -52,6 +53,12 @@ def write_json_atomic(path: Path, obj) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    """JSON to a temporary file beside ``path``, then renamed over it (never half written)."""
+    text = json.dumps(obj, indent=2, default=str)
+    write_atomic(path, lambda tmp: Path(tmp).write_text(text))
 
 
 def _start_time(pid: int) -> str | None:

@@ -11,17 +11,18 @@ have no pickles.
 The weights are written first and ``config.json`` last, each by a rename, so a write cut
 off half-way leaves a folder whose checksum does not match, refused on load with one
 line, never a policy with mismatched parts. Only those two files are written; a folder
-whose ``config.json`` is not cdp's is refused.
+whose ``config.json`` is not cdp's is refused, and so is a second writer while one writes
+(a lock beside the folder, as ``cdp collect`` takes for a dataset).
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import torch
+
+from .folders import run_lock, write_atomic, write_json_atomic
 
 __all__ = ["FORMAT", "check_normalizer", "read_pretrained", "save_pretrained"]
 
@@ -39,21 +40,6 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _replace(path: Path, write) -> None:
-    """``write(tmp_path)``, then rename it onto ``path`` (fsynced): the old file stays until the new one is whole."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".cdp-tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _normalizer_stats(policy) -> dict:
     from .normalizer import key_name
 
@@ -66,11 +52,16 @@ def _normalizer_stats(policy) -> dict:
 
 def save_pretrained(policy, folder) -> Path:
     """Write ``policy`` to ``folder`` as ``config.json`` + ``model.safetensors``; returns the folder."""
-    from safetensors.torch import save_file
-
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise FileExistsError(f"save_pretrained: {folder} is a file, not a folder")
+    with run_lock(folder, path=folder.parent / f".{folder.name}.cdp-lock"):
+        return _save(policy, folder)
+
+
+def _save(policy, folder: Path) -> Path:
+    from safetensors.torch import save_file
+
     config_path = folder / CONFIG
     if config_path.exists():
         try:
@@ -85,11 +76,10 @@ def save_pretrained(policy, folder) -> Path:
     # safetensors stores each tensor's own storage: contiguous copies (the transformer keeps its Linear weights
     # as transposed views) with no memory shared between entries.
     weights = {k: v.detach().cpu().contiguous().clone() for k, v in payload.pop("state_dict").items()}
-    _replace(folder / WEIGHTS, lambda tmp: save_file(weights, tmp, metadata={"format": "pt", "cdp": FORMAT}))
+    write_atomic(folder / WEIGHTS, lambda tmp: save_file(weights, tmp, metadata={"format": "pt", "cdp": FORMAT}))
     config = {"format": FORMAT, "version": VERSION, "policy": payload, "normalizer": _normalizer_stats(policy),
               "weights": {"file": WEIGHTS, "sha256": _sha256(folder / WEIGHTS)}}
-    text = json.dumps(config, indent=1)
-    _replace(config_path, lambda tmp: Path(tmp).write_text(text))
+    write_json_atomic(config_path, config)
     return folder
 
 
