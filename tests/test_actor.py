@@ -237,3 +237,65 @@ def test_state_is_kept_in_the_dtype_the_step_computes_in(policy, config):
     assert a["cdp", "kv_cache"][:, -1].abs().sum() > 0  # written after the AR steps
     # Same noise, history and observations: a bf16 cache moves the actions by bf16 rounding only.
     torch.testing.assert_close(a["action"], b["action"], atol=0.05, rtol=0)
+
+
+def test_primer_overrides_only_documented_transform_hooks_on_the_installed_torchrl():
+    """The primer works on the torchrl that is installed (CI installs the newest the pins allow, so this is the
+    check that lets the pin move) and leans on nothing private of TensorDictPrimer: it defines only the hooks
+    TorchRL documents for writing a Transform, and calls no private primer method."""
+    import ast
+    import inspect
+    import re
+    import textwrap
+    from pathlib import Path
+
+    import torchrl
+    from packaging.version import Version
+
+    from cdp.actor import _CDPPrimer
+
+    hooks = {"transform_output_spec", "transform_observation_spec", "transform_input_spec", "_step", "_inv_call"}
+    defined = {k for k in vars(_CDPPrimer) if not (k.startswith("__") and k.endswith("__"))}
+    assert defined == hooks, defined ^ hooks
+    tree = ast.parse(textwrap.dedent(inspect.getsource(_CDPPrimer)))
+    private_calls = [n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute) and n.attr.startswith("_")
+                     and not n.attr.endswith("__")
+                     and isinstance(n.value, ast.Call) and getattr(n.value.func, "id", None) == "super"]
+    assert not private_calls, f"the primer calls the base class's private {private_calls}"
+    pins = re.search(r'"torchrl>=([\d.]+),<([\d.]+)"', (Path(__file__).parents[1] / "pyproject.toml").read_text())
+    assert Version(pins[1]) <= Version(torchrl.__version__.split("+")[0]) < Version(pins[2])
+
+
+MULTISYNC_SCRIPT = """
+import functools, sys
+sys.path.insert(0, {tests!r})
+import cdp
+from torchrl.collectors import MultiSyncCollector
+from helpers import make_pendulum
+from cdp import CDPActor, CDPConfig, CausalDiffusionPolicy
+if __name__ == "__main__":
+    cfg = CDPConfig(history=8, n_valid=4, n_redundant=2, chunk=2, d_model=32, n_layers=2, cyclic_period=16,
+                    num_inference_steps=3, dropout=0.0)
+    env = make_pendulum()
+    policy = CausalDiffusionPolicy.from_specs(env.observation_spec, env.action_spec, cfg).eval()
+    ms = MultiSyncCollector([functools.partial(make_pendulum, 9)] * 2, CDPActor(policy), frames_per_batch=40,
+                            total_frames=80, auto_register_policy_transforms=True)
+    for batch in ms:
+        print(tuple(batch.shape), flush=True)
+    ms.shutdown()
+    print("shut down", flush=True)
+"""
+
+
+def test_multisync_collector_script_exits_after_shutdown(tmp_path):
+    """A script that runs a MultiSyncCollector and shuts it down exits (torchrl 0.14.1 hung here at exit, as it
+    did with a plain MLP policy; the README says so where it recommends MultiSyncCollector)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "multisync.py"
+    script.write_text(MULTISYNC_SCRIPT.format(tests=str(Path(__file__).parent)))
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.splitlines() == ["(2, 20)", "(2, 20)", "shut down"]

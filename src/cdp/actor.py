@@ -65,7 +65,12 @@ class _CDPPrimer(TensorDictPrimer):
     ``TensorDictPrimer`` registers its keys as observations and as states, and
     copies them from the root to ``"next"`` at every step, which is one copy
     too many for CDPActor (it writes its new state at the root): here they
-    are states only, and a step leaves ``"next"`` alone.
+    are states only, and a step leaves ``"next"`` alone. It stays a
+    ``TensorDictPrimer`` (so collectors' primer detection and ``reset``'s zeros
+    work as for any primer) and overrides only ``Transform``'s documented hooks
+    (``transform_*_spec``, ``_step``, ``_inv_call``); nothing of the primer's own
+    internals is called, so a torchrl minor release that reorganises them leaves
+    it working (``tests/test_actor.py`` runs it on the newest torchrl the pins allow).
     """
 
     def __init__(self, primers, policy_keys, obs_shapes, obs_frames, action_dim, **kwargs):
@@ -98,7 +103,7 @@ class _CDPPrimer(TensorDictPrimer):
         # The env never reads the actor's state: keep it out of the step the base env takes. A batched env
         # indexes every key of its input once per worker, and with the state's keys that cost 40 % of a
         # collector's frames/s at no model compute (benchmarks/collector.py).
-        tensordict = super()._inv_call(tensordict).exclude("cdp", ("next", "cdp"))
+        tensordict = tensordict.exclude("cdp", ("next", "cdp"))
         nxt = tensordict.get("next", None)
         if nxt is not None and nxt.is_empty():  # a ParallelEnv refuses an empty "next"
             tensordict = tensordict.exclude("next")
@@ -114,7 +119,10 @@ class _CDPPrimer(TensorDictPrimer):
         state = input_spec["full_state_spec"]
         if state is None:
             state = Composite(shape=input_spec.shape, device=input_spec.device)
-        input_spec["full_state_spec"] = TensorDictPrimer.transform_observation_spec(self, state)
+        if tuple(self.primers.shape) != tuple(state.shape):   # one state per env of a batched env
+            self.primers = self.primers.expand(*state.shape, *self.primers.shape)
+        state.update(self.primers.clone().to(state.device))
+        input_spec["full_state_spec"] = state
         return input_spec
 
 
