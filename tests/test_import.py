@@ -104,6 +104,7 @@ def lerobot_v21(root):
         write_video(root / "videos" / "chunk-000" / "observation.image" / f"episode_{e:06d}.mp4", IMAGE[rows])
         lines.append(json.dumps({"episode_index": e, "tasks": ["push the T"], "length": n}))
     (root / "meta" / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    (root / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": "push the T"}) + "\n")
     return root
 
 
@@ -137,8 +138,10 @@ def test_a_lerobot_folder_imports_every_value_and_trains_without_an_env(layout, 
     src = (lerobot_v3 if layout == "v3.0" else lerobot_v21)(tmp_path / "lerobot")
     out = tmp_path / "data"
     assert cli(["import", "--lerobot", str(src), "--out", str(out)]) == 0, capsys.readouterr().err
-    ds = assert_imported(out, {"agent_pos": STATE, "environment_state": ENV_STATE, "pixels": IMAGE})
+    ds = assert_imported(out, {("observation", "state"): STATE, ("observation", "environment_state"): ENV_STATE,
+                               ("observation", "image"): IMAGE})
     assert ds.meta["source"]["format"] == layout and ds.meta["obs"] == "pixels"
+    assert [ds.meta["tasks"][str(int(i))] for i in ds.frames["task_index"]] == ["push the T"] * N
     ends = np.cumsum(LENGTHS) - 1
     assert ds.frames["success"].reshape(-1).nonzero().reshape(-1).tolist() == ends.tolist()
     train_without_env(out, tmp_path, capsys)
@@ -148,9 +151,47 @@ def test_lerobot_keys_can_be_renamed_and_chosen(tmp_path, capsys):
     src = lerobot_v3(tmp_path / "lerobot")
     out = tmp_path / "data"
     assert cli(["import", "--lerobot", str(src), "--out", str(out), "--map", "observation.environment_state=keypoints",
-                "--obs-keys", "agent_pos", "keypoints"]) == 0, capsys.readouterr().err
-    ds = assert_imported(out, {"agent_pos": STATE, "keypoints": ENV_STATE})
-    assert ds.obs_keys == ["agent_pos", "keypoints"]
+                "--obs-keys", "observation.state", "keypoints"]) == 0, capsys.readouterr().err
+    ds = assert_imported(out, {("observation", "state"): STATE, "keypoints": ENV_STATE})
+    assert ds.obs_keys == [("observation", "state"), "keypoints"]
+
+
+def test_a_lerobot_folder_gives_the_same_keys_by_import_and_by_torchrls_buffer(tmp_path, capsys):
+    """One key convention: `cdp import --lerobot` and TorchRL's LeRobotExperienceReplay (its columns route,
+    which its hub route calls) name the same LeRobot columns with the same nested keys and the same values."""
+    import pyarrow.parquet as pq
+    from torchrl.data.datasets import LeRobotExperienceReplay
+
+    src = lerobot_v21(tmp_path / "lerobot")
+    out = tmp_path / "data"
+    assert cli(["import", "--lerobot", str(src), "--out", str(out)]) == 0, capsys.readouterr().err
+    ds = DemoDataset.load(out)
+    table = pq.read_table(sorted((src / "data").rglob("*.parquet"))).to_pydict()
+    columns = {k: torch.tensor(np.asarray(v)) for k, v in table.items() if k.startswith("observation.") or k == "action"}
+    columns["observation.images.front"] = torch.zeros(N, 3, 8, 8, dtype=torch.uint8)
+    rb = LeRobotExperienceReplay.from_columns(columns, batch_size=2)
+    theirs = {k for k in rb[:].keys(True, True) if isinstance(k, tuple) and k[0] == "observation"}
+    ours = set(ds.obs_keys)
+    assert ours - {("observation", "image")} == theirs - {("observation", "image", "front")}
+    for key in ours & theirs:
+        assert torch.equal(ds.frames[key], rb[:][key].to(ds.frames[key].dtype)), key
+    from cdp.data.external import lerobot_key
+    assert lerobot_key("observation.images.front") == ("observation", "image", "front")
+
+
+def test_map_refuses_reserved_and_repeated_targets(tmp_path, capsys):
+    """--map onto the actions or the bookkeeping, or two columns onto one key, would leak the target into the
+    input or lose a column: refused with one line, nothing written."""
+    src = lerobot_v3(tmp_path / "lerobot")
+    cases = [(["observation.state=action"], "a key cdp keeps for the actions"),
+             (["observation.state=episode"], "its own bookkeeping"),
+             (["observation.state=step"], "its own bookkeeping"),
+             (["observation.state=x", "observation.environment_state=x"], "onto one key 'x'")]
+    for i, (pairs, says) in enumerate(cases):
+        out = tmp_path / f"out{i}"
+        assert cli(["import", "--lerobot", str(src), "--out", str(out), "--map", *pairs]) == 2
+        err = capsys.readouterr().err
+        assert says in err and len(err.strip().splitlines()) == 1 and not out.exists(), err
 
 
 @pytest.mark.parametrize("fmt", [2, 3])

@@ -66,3 +66,23 @@ def test_one_robot_unbatched_frames_and_bad_input():
         runner.reset(env_ids=[1])
     with pytest.raises(ValueError, match="batch_size must be a count"):
         PolicyRunner(policy, batch_size=0)
+
+
+def test_a_lerobot_keyed_policy_takes_nested_or_dotted_frames():
+    """A policy trained on a LeRobot import reads ("observation", "state"): the runner takes that frame as a
+    TensorDict, nested dicts or LeRobot's flat "observation.state", and all three give the same action."""
+    from tensordict import TensorDict
+
+    key = ("observation", "state")
+    torch.manual_seed(0)
+    policy = CausalDiffusionPolicy.from_specs(Composite({key: Unbounded(shape=(2, 5))}), Bounded(-1, 1, shape=(3,)),
+                                              CFG, obs_keys=[key])
+    x = torch.randn(5)
+    actions = []
+    for frame in (TensorDict({key: x}), {"observation": {"state": x}}, {"observation.state": x}, {key: x}):
+        runner = PolicyRunner(policy)
+        actions.append(runner.select_action(frame))
+    for a in actions[1:]:
+        assert torch.equal(a, actions[0])
+    with pytest.raises(KeyError, match=r"observation key \('observation', 'state'\) is missing"):
+        PolicyRunner(policy).select_action({"observation": x})

@@ -785,9 +785,9 @@ def _parser():
     i.add_argument("--env", help="the cdp env the demonstrations are for (e.g. adroit/hammer); shapes are checked")
     i.add_argument("--obs", choices=_OBS_CHOICES, help="the observation type they give (default: pixels where "
                    "there are images, else state)")
-    i.add_argument("--obs-keys", nargs="+", metavar="KEY", help="import only these observations (our key names)")
+    i.add_argument("--obs-keys", nargs="+", metavar="KEY", help="import only these observations (keys as the dataset names them; dotted = nested: observation.state)")
     i.add_argument("--map", nargs="+", metavar="COLUMN=KEY", help="LeRobot: rename a column "
-                   "(observation.environment_state=keypoints)")
+                   "(observation.state=agent_pos; a dotted KEY is nested)")
     i.add_argument("--revision", help="LeRobot: the hub revision (a tag, branch or commit)")
     i.add_argument("--local", action="store_true", help="Minari: read the local cache ($MINARI_DATASETS_PATH)")
     i.add_argument("--out", required=True, type=Path, help="the dataset folder to write (new or empty)")

@@ -12,13 +12,29 @@ actor's history, K/V cache and action queue. It gives the actions
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from .actor import CDPActor
 from .policy import CausalDiffusionPolicy
 
 __all__ = ["PolicyRunner"]
+
+
+def _lookup(observation, key):
+    """``observation[key]`` for a nested key given as a TensorDict, a tuple-keyed dict, nested dicts or
+    LeRobot's dotted names (``{"observation.state": x}``, as a LeRobot policy's ``select_action`` takes)."""
+    if isinstance(observation, TensorDictBase) or not isinstance(key, tuple):
+        return observation.get(key, None)
+    for name in (key, ".".join(key)):
+        if name in observation:
+            return observation[name]
+    inner = observation
+    for part in key:
+        if not hasattr(inner, "get"):
+            return None
+        inner = inner.get(part, None)
+    return inner
 
 
 class PolicyRunner:
@@ -45,6 +61,9 @@ class PolicyRunner:
         >>> runner.reset(env_ids=[1])                          # env 1 starts again; env 0 goes on
         >>> runner.select_action({"observation": torch.ones(5)[None].expand(2, 5)}).shape
         torch.Size([2, 3])
+
+    A nested key (``("observation", "state")``, as LeRobot data imports) may come as a TensorDict, nested
+    dicts or LeRobot's flat name: ``{"observation.state": x}``.
     """
 
     def __init__(self, policy: CausalDiffusionPolicy, batch_size: int = 1, deterministic: bool = True,
@@ -77,7 +96,7 @@ class PolicyRunner:
                             f"{self.policy.obs_keys}, got {type(observation).__name__}")
         out, unbatched = {}, None
         for key in self.policy.obs_keys:
-            x = observation.get(key, None)
+            x = _lookup(observation, key)
             if x is None:
                 raise KeyError(f"PolicyRunner.select_action: observation key {key!r} is missing (it has "
                                f"{sorted(map(str, observation.keys()))}; the policy reads {self.policy.obs_keys})")

@@ -24,7 +24,7 @@ from tensordict import TensorDict
 from .storage import DatasetError, DemoDataset
 from .windows import bounds_from_ids
 
-__all__ = ["from_minari", "from_lerobot", "from_zarr", "from_hdf5", "check_against_env"]
+__all__ = ["from_minari", "from_lerobot", "from_zarr", "from_hdf5", "check_against_env", "lerobot_key", "as_key"]
 
 
 def _tree(observations, steps: int) -> dict:
@@ -140,8 +140,8 @@ def _build(columns: dict, actions: torch.Tensor, lengths: list, success: torch.T
     frames.set("success", (torch.zeros(n, 1, dtype=torch.bool) if success is None
                            else success.reshape(n, 1).bool()))
     obs_keys = list(columns)
-    meta = {"obs": "state", **meta, "obs_keys": obs_keys,
-            "obs_shapes": {k: list(frames.get(k).shape[1:]) for k in obs_keys},
+    meta = {"obs": "state", **meta, "obs_keys": [_json_key(k) for k in obs_keys],
+            "obs_shapes": {str(k): list(frames.get(k).shape[1:]) for k in obs_keys},
             "action_dim": int(frames.get("action").shape[-1]), "max_steps": int(max(lengths)),
             "attempts": len(lengths), "episodes_requested": len(lengths)}
     return DemoDataset(frames, meta)
@@ -168,10 +168,16 @@ def check_against_env(ds: DemoDataset, env_name: str, obs: str, env_kwargs=None)
         env.close()
     if ds.action_dim != action_dim:
         raise DatasetError(f"the dataset's actions have {ds.action_dim} dims; {env_name} acts in {action_dim}")
+    columns = {tuple(json.loads(k)) if k.startswith("[") else json.loads(k): c
+               for k, c in ds.meta.get("source_columns", {}).items()}
     for key in ds.obs_keys:
         if key not in shapes:
+            have = tuple(ds.frames.get(key).shape[1:])
+            fits = [k for k, s in shapes.items() if s == have and k not in ds.obs_keys]
+            hint = (f"--map {columns.get(key, '.'.join(key) if isinstance(key, tuple) else key)}="
+                    f"{'.'.join(fits[0]) if isinstance(fits[0], tuple) else fits[0]}" if len(fits) == 1 else "--map")
             raise DatasetError(f"the dataset's observation {key!r} is not one {env_name} ({obs}) gives (it gives "
-                               f"{sorted(map(str, shapes))}; rename with --map)")
+                               f"{sorted(map(str, shapes))}; rename with {hint})")
         have = tuple(ds.frames.get(key).shape[1:])
         if have != shapes[key]:
             raise DatasetError(f"the dataset's {key!r} frames are {list(have)}; {env_name} ({obs}) gives "
@@ -179,11 +185,43 @@ def check_against_env(ds: DemoDataset, env_name: str, obs: str, env_kwargs=None)
 
 
 # -- LeRobot ------------------------------------------------------------------------------------------
-# LeRobot's column names -> ours, as our envs name them ("agent_pos" beside images, "observation" alone).
-LEROBOT_KEYS = {"observation.environment_state": "environment_state", "observation.image": "pixels",
-                "action": "action"}
+# LeRobot's columns keep LeRobot's names, nested as TorchRL's LeRobotExperienceReplay nests them, so a policy
+# trained on an import reads the buffer route's data and back: observation.state -> ("observation", "state"),
+# observation.images.<cam> -> ("observation", "image", <cam>), any other dotted name split at its dots.
 _LEROBOT_BOOKKEEPING = {"episode_index", "frame_index", "timestamp", "index", "task_index", "next.reward",
                         "next.done", "next.success", "task"}
+_IMAGES = "observation.images."
+RESERVED_KEYS = ("action", "episode", "step", "success", "task_index")
+
+
+def as_key(name):
+    """A key as the command line writes it (``observation.state``) as a tensordict key (``("observation", "state")``)."""
+    if isinstance(name, (tuple, list)):
+        return tuple(name) if len(name) > 1 else name[0]
+    return tuple(name.split(".")) if "." in name else name
+
+
+def lerobot_key(column: str, key_map: dict | None = None):
+    """The key LeRobot column ``column`` gets, the one TorchRL's ``LeRobotExperienceReplay`` gives it."""
+    if key_map and column in key_map:
+        return as_key(key_map[column])
+    if column.startswith(_IMAGES):
+        return ("observation", "image", column[len(_IMAGES):])
+    return as_key(column)
+
+
+def _check_targets(names: dict, where: str) -> None:
+    """Two columns onto one key, or a column onto the actions or the bookkeeping, would lose data or leak the
+    target into the input: refused, naming both."""
+    seen = {}
+    for column, key in names.items():
+        if key in RESERVED_KEYS or (isinstance(key, tuple) and key[0] in RESERVED_KEYS):
+            raise DatasetError(f"{where}: --map puts {column!r} onto {key!r}, a key cdp keeps for "
+                               f"{'the actions' if key == 'action' else 'its own bookkeeping'}; choose another name")
+        if key in seen:
+            raise DatasetError(f"{where}: --map puts {seen[key]!r} and {column!r} onto one key {key!r}; one would "
+                               "be lost")
+        seen[key] = column
 
 
 def _lerobot_folder(source: str, revision: str | None = None) -> Path:
@@ -281,6 +319,20 @@ def _decode_video(folder: Path, info: dict, key: str, episodes: list, data: dict
     return out
 
 
+def _lerobot_tasks(folder: Path) -> dict:
+    """LeRobot's task table (``meta/tasks.parquet`` in v3, ``meta/tasks.jsonl`` in v2.x): index -> text."""
+    if (folder / "meta" / "tasks.parquet").is_file():
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(folder / "meta" / "tasks.parquet").to_pylist()
+        # v3 writes the task text as the (pandas) index column "__index_level_0__" or as "task".
+        return {int(r["task_index"]): str(r.get("task", r.get("__index_level_0__", ""))) for r in table}
+    if (folder / "meta" / "tasks.jsonl").is_file():
+        rows = [json.loads(line) for line in (folder / "meta" / "tasks.jsonl").read_text().splitlines() if line.strip()]
+        return {int(r["task_index"]): str(r["task"]) for r in rows}
+    return {}
+
+
 def from_lerobot(source: str, env: str | None = None, obs: str | None = None, key_map: dict | None = None,
                  obs_keys=None, revision: str | None = None) -> DemoDataset:
     """A LeRobot dataset (format v2.x or v3.x) as a :class:`DemoDataset`.
@@ -288,12 +340,14 @@ def from_lerobot(source: str, env: str | None = None, obs: str | None = None, ke
     ``source`` is a local folder in LeRobot's on-disk layout (``meta/info.json``,
     ``data/chunk-*/*.parquet``, ``meta/episodes/*.parquet`` in v3 or ``meta/episodes.jsonl`` in
     v2.x) or a hub id (``"lerobot/pusht"``), downloaded by ``huggingface_hub`` as TorchRL's
-    ``LeRobotExperienceReplay`` does; the ``lerobot`` package is not needed. Columns map to our
-    keys: ``observation.state`` to ``"agent_pos"`` beside other observations (``"observation"``
-    alone), ``observation.image`` / ``observation.images.<camera>`` to ``"pixels"`` (``"pixels_<camera>"``
-    with several cameras, decoded from PNG or, for video columns, by PyAV, to ``uint8 [3, H, W]``),
-    ``observation.environment_state`` to ``"environment_state"``, ``next.success`` to
-    ``"success"``; ``key_map`` renames others (``{"observation.environment_state": "keypoints"}``).
+    ``LeRobotExperienceReplay`` does; the ``lerobot`` package is not needed. Columns keep
+    LeRobot's names, nested as ``LeRobotExperienceReplay`` nests them: ``observation.state``
+    is ``("observation", "state")``, ``observation.images.<camera>`` is ``("observation",
+    "image", <camera>)`` (decoded from PNG or, for video columns, by PyAV, to ``uint8 [3, H, W]``),
+    ``observation.environment_state`` is ``("observation", "environment_state")``; ``next.success``
+    is ``"success"``, and the task of each frame is kept as ``"task_index"`` with its text in
+    ``meta["tasks"]``. ``key_map`` renames (``{"observation.state": "agent_pos"}``: the names an
+    env gives); ``obs_keys`` chooses, in either spelling (``"observation.state"``).
     """
     import numpy as np
 
@@ -329,22 +383,18 @@ def from_lerobot(source: str, env: str | None = None, obs: str | None = None, ke
         if not episodes:
             raise DatasetError(f"{folder}: video columns {video_keys} but no episode metadata "
                                f"({'meta/episodes/*.parquet' if v3 else 'meta/episodes.jsonl'})")
-    cameras = [k for k in [*data, *video_keys] if k == "observation.image" or k.startswith("observation.images.")]
-    names = dict(LEROBOT_KEYS)
-    for cam in cameras:
-        names[cam] = "pixels" if len(cameras) == 1 else "pixels_" + cam.rsplit(".", 1)[-1]
-    others = [k for k in [*data, *video_keys] if k.startswith("observation.") and k != "observation.state"]
-    names["observation.state"] = "agent_pos" if others else "observation"
-    names.update(key_map or {})
-    unknown = [k for k in (key_map or {}) if k not in data and k not in video_keys]
+    all_columns = list(dict.fromkeys([*data, *video_keys]))
+    unknown = [k for k in (key_map or {}) if k not in all_columns]
     if unknown:
-        raise DatasetError(f"{folder}: --map names {unknown[0]!r}, not a column (columns: {sorted([*data, *video_keys])})")
+        raise DatasetError(f"{folder}: --map names {unknown[0]!r}, not a column (columns: {sorted(all_columns)})")
+    wanted = [c for c in all_columns if c in (key_map or {}) or c != "action" and c.startswith("observation.")
+              and c not in _LEROBOT_BOOKKEEPING]
+    names = {c: lerobot_key(c, key_map) for c in wanted}
+    _check_targets(names, str(folder))
+    chosen = None if obs_keys is None else [as_key(k) for k in obs_keys]
     columns = {}
-    for name in dict.fromkeys([*data, *video_keys]):
-        asked = name in (key_map or {})
-        if name == "action" or not asked and (name in _LEROBOT_BOOKKEEPING or not name.startswith("observation.")):
-            continue
-        if obs_keys is not None and names.get(name, name) not in obs_keys:
+    for name, key in names.items():
+        if chosen is not None and key not in chosen:
             continue
         if name in video_keys:
             value = _decode_video(folder, info, name, episodes, data, v3)
@@ -352,15 +402,31 @@ def from_lerobot(source: str, env: str | None = None, obs: str | None = None, ke
             value = _decode_images(data[name][1])
         else:
             value = data[name]
-        columns[names.get(name, name)] = _as_frames(value)
-    columns = _pick(columns, obs_keys, str(folder))
+        columns[key] = _as_frames(value)
+    columns = _pick(columns, chosen, str(folder))
     ep = data["episode_index"].astype(np.int64)
     _, lengths = np.unique(ep, return_counts=True)
     success = torch.from_numpy(data["next.success"].astype(bool)) if "next.success" in data else None
-    kind = obs or ("pixels" if any(k.startswith("pixels") for k in columns) else "state")
-    return _build(columns, _as_frames(data["action"]).reshape(len(ep), -1), lengths.tolist(), success, str(folder),
-                  {"env": env, "obs": kind, "source": {"lerobot": str(source), "format": f"v{version}"},
-                   "expert": f"lerobot:{source}", "fps": info.get("fps")})
+    meta = {"env": env, "source": {"lerobot": str(source), "format": f"v{version}"}, "expert": f"lerobot:{source}",
+            "fps": info.get("fps"), "source_columns": {json.dumps(_json_key(k)): c for c, k in names.items()}}
+    if "task_index" in data:
+        tasks = _lerobot_tasks(folder)
+        columns_extra = {"task_index": torch.from_numpy(data["task_index"].astype(np.int64))}
+        meta["tasks"] = {str(i): tasks.get(i, "") for i in sorted(set(data["task_index"].astype(int).tolist()))}
+    else:
+        columns_extra = {}
+    kind = obs or ("pixels" if any(f.get("dtype") in ("video", "image") for c, f in features.items()
+                                    if c in names and names[c] in columns) else "state")
+    meta["obs"] = kind
+    ds = _build(columns, _as_frames(data["action"]).reshape(len(ep), -1), lengths.tolist(), success, str(folder),
+                meta)
+    for key, value in columns_extra.items():
+        ds.frames.set(key, value)
+    return ds
+
+
+def _json_key(key):
+    return list(key) if isinstance(key, tuple) else key
 
 
 # -- Diffusion Policy's zarr --------------------------------------------------------------------------
