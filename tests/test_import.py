@@ -319,3 +319,33 @@ def test_an_import_given_an_env_is_checked_against_it(tmp_path, capsys):
     assert cli(["import", "--zarr", str(path), "--env", "metaworld/reach", "--out", str(tmp_path / "bad")]) == 2
     err = capsys.readouterr().err
     assert "'state' is not one metaworld/reach (state) gives" in err and not (tmp_path / "bad").exists()
+
+
+def test_training_normalises_with_a_lerobot_datasets_own_statistics_in_either_mode(tmp_path, capsys):
+    """LeRobot's meta/stats.json comes in with the import and the normaliser takes it (mean / std or min-max),
+    and the pretrained folder records which mode and where the statistics came from; keys the file does not
+    cover are fitted to the frames."""
+    from cdp import CausalDiffusionPolicy
+
+    src = lerobot_v3(tmp_path / "lerobot")
+    given = {"observation.state": {"mean": [1.0, -2.0], "std": [3.0, 0.5], "min": [-9.0, -9.0], "max": [9.0, 7.0]}}
+    (src / "meta" / "stats.json").write_text(json.dumps(given))
+    data = tmp_path / "data"
+    assert cli(["import", "--lerobot", str(src), "--out", str(data), "--obs-keys", "observation.state"]) == 0
+    assert DemoDataset.load(data).meta["stats"] == given
+    for mode, centre, scale in (("mean-std", [1.0, -2.0], [3.0, 0.5]), ("min-max", [0.0, -1.0], [9.0, 8.0])):
+        run = tmp_path / mode
+        assert cli(["train", "--data", str(data), "--out", str(run), "--steps", "1", "--quiet", *TINY,
+                    "--set", f"normalize={mode}"]) == 0, capsys.readouterr().err
+        assert cli(["export-pretrained", "--checkpoint", str(run / "checkpoint.pt"), "--out", str(run / "hf")]) == 0
+        policy = CausalDiffusionPolicy.from_pretrained(run / "hf")
+        c, s = policy.normalizer._buffers_of(("observation", "state"))
+        assert c.tolist() == centre and s.tolist() == scale, mode
+        config = json.loads((run / "hf" / "config.json").read_text())["normalizer"]
+        assert config["observation.state"]["mode"] == mode and config["observation.state"]["from"] == "dataset statistics"
+        assert config["action"] == {**config["action"], "mode": mode, "from": "data"}
+        c, s = policy.normalizer._buffers_of("action")
+        expect = (ACTION.mean(0), ACTION.std(0)) if mode == "mean-std" else \
+            ((ACTION.max(0) + ACTION.min(0)) / 2, (ACTION.max(0) - ACTION.min(0)) / 2)
+        np.testing.assert_allclose(c.numpy(), expect[0], rtol=1e-5)
+        np.testing.assert_allclose(s.numpy(), expect[1], rtol=1e-5)

@@ -358,6 +358,7 @@ class CausalDiffusionPolicy(TensorDictSequential):
             # How the policy was composed where it departs from what its config builds (see describe_part).
             "encoder_part": None if recipe is not None else _describe_or_none(enc),
             "parts": self._composition(),
+            "normalizer": {k: dict(v) for k, v in self.normalizer.modes.items()},
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
 
@@ -425,6 +426,8 @@ class CausalDiffusionPolicy(TensorDictSequential):
             state = _upgrade_v1(state)
         _check_state_dict(policy, state, source)
         policy.load_state_dict(state)
+        policy.normalizer.modes.update({k: dict(v) for k, v in (payload.get("normalizer") or {}).items()
+                                        if k in policy.normalizer.modes})
         return policy
 
     def _recompose(self, parts: dict, source: str) -> None:

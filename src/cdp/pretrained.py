@@ -46,7 +46,8 @@ def _normalizer_stats(policy) -> dict:
     out = {}
     for key in policy.normalizer.keys:
         centre, scale = policy.normalizer._buffers_of(key)
-        out[key_name(key)] = {"centre": centre.tolist(), "scale": scale.tolist(), "mode": "min-max"}
+        out[key_name(key)] = {"centre": centre.tolist(), "scale": scale.tolist(),
+                              **policy.normalizer.modes.get(key_name(key), {})}
     return out
 
 

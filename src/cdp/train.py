@@ -124,11 +124,16 @@ class TrainConfig:
     compile: bool = False
     bf16: bool = False
     device: str = "cpu"
+    normalize: str = "min-max"
 
     def __post_init__(self):
         from .config import check_types
 
         check_types(self, "TrainConfig")
+        from .normalizer import MODES
+
+        if self.normalize not in MODES:
+            raise ValueError(f"TrainConfig.normalize: one of {MODES}, got {self.normalize!r}")
         for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name}: must be >= 1, got {getattr(self, name)}")
@@ -417,7 +422,7 @@ class Trainer:
         if isinstance(self.logger, str):
             self.logger = make_logger(self.logger, self.out) if self.rank == 0 else None
         if self.ema is None:
-            fit_normalizer(self.policy, self.dataset)
+            fit_normalizer(self.policy, self.dataset, mode=cfg.normalize)
             self.ema = EMA(self.policy, cfg.ema_power, cfg.ema_max)
 
     def _fit(self, end: int) -> dict:

@@ -63,29 +63,55 @@ def windows_buffer(data, config, batch_size: int, generator: torch.Generator | N
                                   batch_size=batch_size)
 
 
-def fit_normalizer(policy, data, chunk: int = 65_536) -> None:
-    """Fit the policy's normaliser (actions and vector observations) to the data's range.
+def fit_normalizer(policy, data, chunk: int = 65_536, mode: str = "min-max", stats: dict | None = None) -> None:
+    """Fit the policy's normaliser (actions and vector observations) in ``mode`` (``"min-max"`` or ``"mean-std"``).
 
-    ``data`` is a :class:`DemoDataset`, a replay buffer or a storage; the columns are read in
-    chunks, so a memory-mapped dataset is never loaded whole.
+    ``data`` is a :class:`DemoDataset`, a replay buffer or a storage. A key the dataset's own
+    statistics cover (``stats``, else a DemoDataset's ``meta["stats"]``, which ``cdp import
+    --lerobot`` reads from LeRobot's ``meta/stats.json``) takes them, as LeRobot policies do;
+    the others are computed from the frames, read in chunks, so a memory-mapped dataset is
+    never loaded whole. ``policy.normalizer.modes`` records which.
     """
+    from ..normalizer import MODES, key_name
+
+    if mode not in MODES:
+        raise ValueError(f"fit_normalizer: mode must be one of {MODES}, got {mode!r}")
     if isinstance(data, TensorDictReplayBuffer):
         data = data.storage
+    if stats is None and isinstance(data, DemoDataset):
+        stats = data.meta.get("stats")
     frames = data.frames if isinstance(data, DemoDataset) else stored_frames(data)
     n = frames.batch_size[0]
     keys = set(frames.keys(True, True))
+    need = ("min", "max") if mode == "min-max" else ("mean", "std")
     for key in ["action", *policy.state_keys]:
         if key not in keys:
             raise DatasetError(f"the data has no {'observation ' if key != 'action' else ''}{key!r} that the policy "
                                f"reads (it has {sorted(map(str, keys))})")
+        dim = frames.get(key).shape[-1]
+        given = (stats or {}).get(key_name(key)) or {}
+        if all(k in given for k in need):
+            a, b = (torch.as_tensor(given[k], dtype=torch.float64).reshape(-1) for k in need)
+            if a.numel() != dim or b.numel() != dim:
+                raise DatasetError(f"the dataset's statistics for {key_name(key)!r} have {a.numel()} values, its "
+                                   f"frames {dim} dims")
+            (policy.normalizer.set_range if mode == "min-max" else policy.normalizer.set_mean_std)(
+                key, a, b, source="dataset statistics")
+            continue
         low = high = None
+        total, sq, count = torch.zeros(dim, dtype=torch.float64), torch.zeros(dim, dtype=torch.float64), 0
         for start in range(0, n, chunk):
             x = frames.get(key)[start:min(n, start + chunk)]
-            x = x.reshape(-1, x.shape[-1]).float()
+            x = x.reshape(-1, x.shape[-1]).double()
             lo, hi = x.min(0).values, x.max(0).values
             low = lo if low is None else torch.minimum(low, lo)
             high = hi if high is None else torch.maximum(high, hi)
-        policy.normalizer.set_range(key, low, high)
+            total, sq, count = total + x.sum(0), sq + (x * x).sum(0), count + x.shape[0]
+        if mode == "min-max":
+            policy.normalizer.set_range(key, low, high)
+        else:
+            mean = total / count
+            policy.normalizer.set_mean_std(key, mean, (sq / count - mean * mean).clamp_min(0).sqrt())
 
 
 def _versions() -> dict:

@@ -333,6 +333,43 @@ def _lerobot_tasks(folder: Path) -> dict:
     return {}
 
 
+def _lerobot_stats(folder: Path, names: dict) -> dict:
+    """LeRobot's ``meta/stats.json`` for the imported columns, keyed as the normaliser names keys (``"a.b"``):
+    ``{"observation.state": {"mean": [...], "std": [...], "min": [...], "max": [...]}}``."""
+    import math
+
+    from ..normalizer import key_name
+
+    path = folder / "meta" / "stats.json"
+    if not path.is_file():
+        return {}
+    try:
+        stats = json.loads(path.read_text())
+    except ValueError as err:
+        raise DatasetError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(stats, dict):
+        raise DatasetError(f"{path}: holds a {type(stats).__name__}, not a table of columns")
+    out = {}
+    for column, key in names.items():
+        entry = stats.get(column)
+        if not isinstance(entry, dict):
+            continue
+        kept = {}
+        for field in ("min", "max", "mean", "std"):
+            if field not in entry:
+                continue
+            values = entry[field]
+            flat = values if isinstance(values, list) else [values]
+            while flat and isinstance(flat[0], list):   # image stats are [C, 1, 1]
+                flat = [v for row in flat for v in row]
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in flat):
+                raise DatasetError(f"{path}: {column!r} {field} holds a value that is not a finite number")
+            kept[field] = [float(v) for v in flat]
+        if kept:
+            out[key_name(key)] = kept
+    return out
+
+
 def from_lerobot(source: str, env: str | None = None, obs: str | None = None, key_map: dict | None = None,
                  obs_keys=None, revision: str | None = None) -> DemoDataset:
     """A LeRobot dataset (format v2.x or v3.x) as a :class:`DemoDataset`.
@@ -346,7 +383,8 @@ def from_lerobot(source: str, env: str | None = None, obs: str | None = None, ke
     "image", <camera>)`` (decoded from PNG or, for video columns, by PyAV, to ``uint8 [3, H, W]``),
     ``observation.environment_state`` is ``("observation", "environment_state")``; ``next.success``
     is ``"success"``, and the task of each frame is kept as ``"task_index"`` with its text in
-    ``meta["tasks"]``. ``key_map`` renames (``{"observation.state": "agent_pos"}``: the names an
+    ``meta["tasks"]``. LeRobot's ``meta/stats.json`` is kept as ``meta["stats"]``, which training
+    normalises with (``fit_normalizer``). ``key_map`` renames (``{"observation.state": "agent_pos"}``: the names an
     env gives); ``obs_keys`` chooses, in either spelling (``"observation.state"``).
     """
     import numpy as np
@@ -409,6 +447,9 @@ def from_lerobot(source: str, env: str | None = None, obs: str | None = None, ke
     success = torch.from_numpy(data["next.success"].astype(bool)) if "next.success" in data else None
     meta = {"env": env, "source": {"lerobot": str(source), "format": f"v{version}"}, "expert": f"lerobot:{source}",
             "fps": info.get("fps"), "source_columns": {json.dumps(_json_key(k)): c for c, k in names.items()}}
+    stats = _lerobot_stats(folder, {**{c: k for c, k in names.items() if k in columns}, "action": "action"})
+    if stats:
+        meta["stats"] = stats
     if "task_index" in data:
         tasks = _lerobot_tasks(folder)
         columns_extra = {"task_index": torch.from_numpy(data["task_index"].astype(np.int64))}
