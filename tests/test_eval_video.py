@@ -33,3 +33,23 @@ def test_the_recorder_keeps_one_list_of_frames_per_episode():
     env.rollout(12, break_when_any_done=False)    # 5-step episodes: resets at 0, 5, 10
     assert [len(ep) for ep in rec.episodes][:2] == [6, 6]
     assert len(rec.episodes) == 3 and rec.episodes[0][0].dtype == np.uint8
+
+
+def test_the_readmes_video_example_runs_without_moviepy_on_a_state_run(reach_data, tmp_path, capsys, monkeypatch):
+    """`cdp eval --video 2 --logger tensorboard` on a state run, where moviepy is missing: the MP4s are written,
+    the scalars logged, and one line says that this state run's videos are the MP4 files (no error)."""
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "moviepy" else real(name, *a))
+    out = tmp_path / "run"
+    assert cli(["train", "--data", str(reach_data), "--out", str(out), "--steps", "2", "--eval-episodes", "0",
+                "--quiet", "--set", *TINY]) == 0
+    videos = tmp_path / "videos"
+    assert cli(["eval", "--checkpoint", str(out / "checkpoint.pt"), "--episodes", "1", "--max-steps", "6",
+                "--video", "1", "--video-dir", str(videos), "--logger", "tensorboard", "--quiet"]) == 0, \
+        capsys.readouterr().err
+    said = capsys.readouterr().out
+    assert "this state run's videos are the MP4 files" in said and "pixels" not in said
+    assert [f.name for f in videos.glob("*.mp4")] == ["noise0_episode0.mp4"]
+    assert list(videos.rglob("events.out.tfevents*")), "the tensorboard logger got the scalars"

@@ -257,16 +257,12 @@ def _check_device(device: str | None) -> None:
         raise CLIError(f"--device {device}: MPS is not available here")
 
 
-def _check_logger(kind: str, obs: str) -> None:
+def _check_logger(kind: str) -> None:
     import importlib.util
 
     need = {"tensorboard": "tensorboard", "wandb": "wandb"}.get(kind)
     if need and importlib.util.find_spec(need) is None:
         raise CLIError(f"--logger {kind} needs the {need} package: pip install 'cdp[{kind}]' (or --logger csv)")
-    # Rollout videos of image runs: TensorBoard writes them through moviepy, W&B through moviepy too.
-    if kind in ("tensorboard", "wandb") and obs == "pixels" and importlib.util.find_spec("moviepy") is None:
-        raise CLIError(f"--logger {kind} with pixels logs rollout videos, which need moviepy: "
-                       "pip install 'cdp[video]' (or --logger csv, which keeps videos as tensors)")
 
 
 def cmd_collect(args):
@@ -415,7 +411,7 @@ def cmd_train(args, extra_eval=None):
     tcfg = TrainConfig(**train)
     config = CDPConfig(**({**model, "history": 0} if args.policy == "dp" else model))
     _check_train_fits(config, tcfg, dataset)
-    _check_logger(args.logger, obs)
+    _check_logger(args.logger)
     if dataset.meta.get("env") not in (None, env_name):
         raise CLIError(f"dataset {args.data} was made on {dataset.meta['env']}, not {env_name}")
     if dataset.meta.get("obs") not in (None, obs):
@@ -587,8 +583,8 @@ def cmd_eval(args):
             raise CLIError("--video writes MP4s with PyAV: pip install 'cdp[video]'")
         videos_dir = Path(args.video_dir) if args.video_dir else Path(args.checkpoint).with_suffix(".videos")
         _check_writable(videos_dir / "probe", "--video-dir")
-    _check_logger(args.logger, "pixels" if args.video else obs)
-    from .train import make_logger
+    _check_logger(args.logger)
+    from .train import log_video, make_logger
 
     logger = make_logger(args.logger, videos_dir or Path(args.checkpoint).parent, name="eval") \
         if args.logger != "none" else None
@@ -612,8 +608,9 @@ def cmd_eval(args):
             name = f"noise{noise:g}_episode{k}.mp4"
             write_mp4(videos_dir / name, video)
             print(f"wrote {videos_dir / name} ({video.shape[0]} frames)")
-            if logger is not None:
-                logger.log_video(f"eval/noise{noise:g}/episode{k}", video[None], step=0)   # (1, T, C, H, W)
+            if logger is not None and not log_video(logger, f"eval/noise{noise:g}/episode{k}", video[None], 0):
+                print(f"(--logger {args.logger} logs videos through moviepy, not installed here: this {obs} run's "
+                      "videos are the MP4 files)")
         if logger is not None:
             for key in ("success_rate", "mean_return", "mean_length"):
                 logger.log_scalar(f"eval/noise{noise:g}/{key}", float(r[key]), step=0)

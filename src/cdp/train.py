@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import logging
 import math
 import os
 import tempfile
@@ -24,6 +25,8 @@ from .data import DemoDataset, WindowSampler, fit_normalizer, windows_buffer
 from .data.windows import assemble_windows, gather, stored_frames
 from .folders import RECORD, FolderError, FolderRecord, run_lock
 from .policy import CausalDiffusionPolicy, atomic_save, read_checkpoint
+
+log = logging.getLogger(__name__)
 
 __all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT", "RunFolderError", "claim_run_folder", "run_lock",
            "estimate_train_bytes"]
@@ -453,7 +456,7 @@ class Trainer:
                 self._log({f"eval/{k}": v for k, v in result.items() if isinstance(v, (int, float))})
                 frames = result.pop("frames", None)
                 if frames is not None and self.logger is not None:
-                    self.logger.log_video("eval/rollout", frames[None], step=self.step)  # (1, T, C, H, W)
+                    log_video(self.logger, "eval/rollout", frames[None], self.step)  # (1, T, C, H, W)
                 metrics.update({f"eval/{k}": v for k, v in result.items()})
         bar.close()
         if self.world > 1:
@@ -495,6 +498,26 @@ def make_logger(kind: str, out: Path, name: str = "cdp"):
         # Rollout videos are kept as tensors (.pt): get_logger's MP4 would need torchcodec.
         return CSVLogger(exp_name=name, log_dir=str(out), video_format="pt")
     return get_logger(kind, logger_name=str(out), experiment_name=name)
+
+
+def log_video(logger, tag: str, video, step: int) -> bool:
+    """``logger.log_video`` where the logger can write videos here; ``False`` (and one warning a process) where it
+    cannot: TorchRL's TensorBoard and W&B loggers write them through moviepy, which cdp does not need (its own
+    MP4s are written by PyAV), so a missing moviepy costs the logged copy, never the run."""
+    import importlib.util
+
+    if type(logger).__name__ in ("TensorboardLogger", "WandbLogger") and importlib.util.find_spec("moviepy") is None:
+        if not _VIDEO_NOTED:
+            _VIDEO_NOTED.append(tag)
+            log.warning("%s logs videos through moviepy, which is not installed: %r is not logged there "
+                        "(pip install moviepy; `cdp eval --video` writes MP4 files all the same)",
+                        type(logger).__name__, tag)
+        return False
+    logger.log_video(tag, video, step=step)
+    return True
+
+
+_VIDEO_NOTED: list = []
 
 
 if __name__ == "__main__":  # the entry is the CLI's (cdp/__main__.py): this module does not import it
