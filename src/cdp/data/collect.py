@@ -7,7 +7,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import ExcludeTransform
 
 from ..folders import run_lock
 from .storage import DatasetError, DemoDataset, _check_replaceable, _key_to_json, _column_file, _read_meta, clean_partials
@@ -16,24 +16,18 @@ from .windows import WindowSampler, stored_frames
 __all__ = ["DropActorState", "state_free_replay_buffer", "collect_demos", "fit_normalizer", "windows_buffer"]
 
 
-class DropActorState(Transform):
+class DropActorState(ExcludeTransform):
     """A replay-buffer transform that drops the ``"cdp"`` actor state when data is written.
 
-    A collector stores the actor's state (history, K/V cache, queue) in
-    every frame; a demonstration buffer needs none of it, and the cache alone
-    is hundreds of kB a frame at the default size. To keep the state, build
-    the buffer without this transform (``state_free_replay_buffer(...,
+    TorchRL's ``ExcludeTransform("cdp", ("next", "cdp"), inverse=True)``, named: a collector
+    stores the actor's state (history, K/V cache, queue) in every frame; a demonstration buffer
+    needs none of it, and the cache alone is hundreds of kB a frame at the default size. To keep
+    the state, build the buffer without this transform (``state_free_replay_buffer(...,
     keep_state=True)``).
     """
 
     def __init__(self):
-        super().__init__(in_keys=[], out_keys=[])
-
-    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return tensordict.exclude("cdp", ("next", "cdp"))
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return tensordict
+        super().__init__("cdp", ("next", "cdp"), inverse=True)
 
 
 def state_free_replay_buffer(storage, keep_state: bool = False, **kwargs) -> TensorDictReplayBuffer:
