@@ -119,3 +119,49 @@ def test_python_m_cdp_train_takes_the_train_arguments():
     # The old entry (train.py no longer imports the CLI above it) says where the entry went.
     r = subprocess.run([sys.executable, "-m", "cdp.train", "--help"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 1 and "run `python -m cdp train ...`" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("train:\n  steps: abc\n", "train.steps"),
+    ("model:\n  history: 8.5\n", "model.history"),
+    ("eval: abc\n", "'eval' must be a mapping"),
+    ("eval:\n  episodes: -5\n", "eval.episodes: must be at least 0"),
+    ("train:\n  device: cuda\n", "train.device"),
+    ("model:\n  n_heads: 3\n", "n_heads (3)"),
+    ("train:\n  lr: -1\n", "TrainConfig.lr"),
+    ("policy: ../../esc\n", "policy: must be cdp or dp"),
+    ("policy: ${oc.env:HOME}\n", "policy: must be cdp or dp"),
+    ("obs: lidar\n", "obs: must be one of"),
+])
+def test_a_bad_value_in_a_config_file_is_refused_before_anything_runs(data, tmp_path, capsys, text, needle):
+    import torch as _torch
+
+    if "cuda" in text and _torch.cuda.is_available():
+        pytest.skip("this machine has a GPU, so cuda is a good device")
+    work = tmp_path / "work"
+    work.mkdir()
+    bad = work / "bad.yaml"
+    bad.write_text(text)
+    before = sorted(p for p in tmp_path.rglob("*"))
+    assert cli(["train", "--config", str(bad), "--data", str(data), "--out", str(work / "a" / "r"),
+                "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and needle in err[0], err
+    assert sorted(p for p in tmp_path.rglob("*")) == before  # nothing made, inside --out or above it
+
+
+def test_resuming_from_an_edited_config_file_applies_or_refuses_the_edit(data, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert cli(["train", "--data", str(data), "--out", str(run), "--steps", "2", "--eval-episodes", "0",
+                "--quiet", "--set", *TINY]) == 0
+    conf = run / "config.yaml"
+    text = conf.read_text()
+    conf.write_text(text.replace("lr: 0.001", "lr: 0.5") if "lr: 0.001" in text else text.replace("  lr:", "  lr: 0.5 #"))
+    capsys.readouterr()
+    assert cli(["train", "--config", str(conf), "--out", str(run), "--resume", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--resume: lr was" in err and "0.5" in err
+    conf.write_text(text.replace("\n  steps: 2\n", "\n  steps: 4\n"))
+    assert cli(["train", "--config", str(conf), "--out", str(run), "--resume", "--quiet"]) == 0
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
+    assert read_config(conf)["train"]["steps"] == 4

@@ -13,6 +13,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 from .config import CDPConfig
 
@@ -27,8 +28,37 @@ _OBS_CHOICES = _OBS + ("keypoints",)  # Push-T's keypoints
 CONFIG_KEYS = ("env", "obs", "policy", "data", "model", "train", "collect", "eval")
 
 
+@dataclasses.dataclass
+class _CollectSection:
+    episodes: int = 50
+    max_steps: Optional[int] = None
+
+
+@dataclasses.dataclass
+class _EvalSection:
+    episodes: int = 10
+    max_steps: Optional[int] = None
+
+
+def _schema():
+    """The whole file as an OmegaConf structured config: the dataclasses are the schema, so a value of
+    the wrong type is named by its key (``train.steps``) before anything runs."""
+    from .train import TrainConfig
+
+    field = dataclasses.field
+    # Built with real types: this module's annotations are strings, which OmegaConf resolves globally.
+    return dataclasses.make_dataclass("RunFile", [
+        ("env", Optional[str], None), ("obs", Optional[str], None), ("policy", str, "cdp"),
+        ("data", Optional[str], None), ("model", CDPConfig, field(default_factory=CDPConfig)),
+        ("train", TrainConfig, field(default_factory=TrainConfig)),
+        ("collect", _CollectSection, field(default_factory=_CollectSection)),
+        ("eval", _EvalSection, field(default_factory=_EvalSection))])
+
+
 def read_config(path) -> dict:
-    """A run config file (YAML) as a plain dict, its keys checked (a wrong one is named with the file)."""
+    """A run config file (YAML) as a plain dict of the keys it gives, checked against the schema of
+    CDPConfig, TrainConfig and the run's own fields (OmegaConf's structured configs) and then by the
+    dataclasses' own rules: a wrong key, type or value is named with the file, before anything runs."""
     import yaml
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
@@ -49,15 +79,64 @@ def read_config(path) -> dict:
     unknown = [k for k in conf if k not in CONFIG_KEYS]
     if unknown:
         raise CLIError(f"{path}: unknown key {unknown[0]!r} (a config has {', '.join(CONFIG_KEYS)})")
-    for section, cls in (("model", CDPConfig), ("train", TrainConfig)):
+    sections = {"model": CDPConfig, "train": TrainConfig, "collect": _CollectSection, "eval": _EvalSection}
+    for section, cls in sections.items():
+        if section not in ("model", "train") and section not in conf:
+            continue
         conf.setdefault(section, {})
         if not isinstance(conf[section], dict):
-            raise CLIError(f"{path}: {section!r} must be a mapping of {cls.__name__} fields")
+            raise CLIError(f"{path}: {section!r} must be a mapping of {cls.__name__.strip('_')} fields")
         fields = {f.name for f in dataclasses.fields(cls)}
         bad = [k for k in conf[section] if k not in fields]
         if bad:
-            raise CLIError(f"{path}: {section}.{bad[0]} is not a field of {cls.__name__}")
-    return conf
+            raise CLIError(f"{path}: {section}.{bad[0]} is not a field of {cls.__name__.strip('_')}")
+    try:
+        merged = OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(_schema()), conf))
+    except OmegaConfBaseException as err:
+        value = getattr(err, "value", None)
+        raise CLIError(f"{path}: {err.full_key}: {str(err).splitlines()[0]}" if value is not None or err.full_key
+                       else f"{path}: {str(err).splitlines()[0]}") from None
+    # The file's own keys, with the schema's conversions (YAML's 1 for a float field becomes 1.0).
+    out = {k: ({f: _plain(merged[k][f]) for f in v} if isinstance(v, dict) else merged[k]) for k, v in conf.items()}
+    _check_run_file(path, out, merged)
+    return out
+
+
+def _plain(value):
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _check_run_file(path: Path, conf: dict, merged: dict) -> None:
+    """The values' own rules, before any work: names are names (``policy`` is written into folder and
+    logger names), counts are counts, and the model and train sections build their dataclasses."""
+    from .train import TrainConfig
+
+    def fail(key, rule):
+        raise CLIError(f"{path}: {key}: {rule}")
+
+    if merged["policy"] not in ("cdp", "dp"):
+        fail("policy", f"must be cdp or dp, got {merged['policy']!r}")
+    if merged["obs"] is not None and merged["obs"] not in _OBS_CHOICES:
+        fail("obs", f"must be one of {', '.join(_OBS_CHOICES)}, got {merged['obs']!r}")
+    if merged["env"] is not None and (not merged["env"].strip() or ".." in merged["env"].split("/")
+                                      or merged["env"].startswith("/")):
+        fail("env", f"must be a registered env name such as metaworld/reach, got {merged['env']!r}")
+    for section, low in (("collect", 1), ("eval", 0)):
+        if section in conf:
+            if merged[section]["episodes"] < low:
+                fail(f"{section}.episodes", f"must be at least {low}, got {merged[section]['episodes']}")
+            if merged[section]["max_steps"] is not None and merged[section]["max_steps"] < 1:
+                fail(f"{section}.max_steps", f"must be at least 1, got {merged[section]['max_steps']}")
+    for section, cls in (("model", CDPConfig), ("train", TrainConfig)):
+        try:
+            cls(**conf[section])
+        except ValueError as err:  # names the field: CDPConfig.n_heads: ...
+            raise CLIError(f"{path}: {err}") from None
+    if "device" in conf["train"]:
+        try:
+            _check_device(conf["train"]["device"])
+        except CLIError as err:
+            fail("train.device", str(err).removeprefix("--device "))
 
 
 def _presets() -> dict:
@@ -172,7 +251,7 @@ def _resumed_settings(ckpt_path: Path, args, model: dict, train: dict, given: se
     if changed:
         key, was, now = changed[0]
         raise CLIError(f"--resume: {key} was {was!r} in {ckpt_path}, {now!r} asked for; a resumed run keeps it "
-                       f"(only {', '.join(RESUMABLE)} may change): drop the --set, or start a new run")
+                       f"(only {', '.join(RESUMABLE)} may change): undo the change (--set or the config file), or start a new run")
     new_train = {**recorded_train, **{k: train[k] for k in given if k in RESUMABLE}}
     if args.steps is not None:
         new_train["steps"] = args.steps
@@ -392,6 +471,10 @@ def cmd_train(args, extra_eval=None):
             raise CLIError(str(err)) from None
     model, train = dict(preset["model"]), dict(preset["train"])
     given = _overrides(args.set, model, train)
+    if getattr(args, "config", None) is not None:
+        # A file's settings are asked for as much as --set's: a resume compares them with the checkpoint
+        # (an edited lr is refused, an edited steps applied), never drops them.
+        given |= set(preset["model"]) | set(preset["train"])
     _at_least("--steps", args.steps, 1)
     _at_least("--eval-episodes", args.eval_episodes, 0)
     if args.steps is not None:
