@@ -118,3 +118,46 @@ def test_a_second_writer_on_the_same_folder_is_refused_while_one_writes(tmp_path
     policy.save_pretrained(folder)
     assert not lock.exists(), "the lock is released after a save"
     CausalDiffusionPolicy.from_pretrained(folder)
+
+
+def test_push_to_hub_and_a_hub_id_round_trip_offline_through_the_hub_cache(tmp_path, monkeypatch):
+    """push_to_hub's upload lands in a local stand-in for the hub, laid out as huggingface_hub's cache;
+    a fresh process with HF_HUB_OFFLINE=1 loads the hub id from that cache and acts the same."""
+    import shutil
+
+    import huggingface_hub
+
+    cache, calls = tmp_path / "hub-cache", []
+
+    class LocalHub:  # the two HfApi calls push_to_hub makes, served by a folder
+        def __init__(self, token=None):
+            calls.append(("token", token))
+
+        def create_repo(self, repo_id, private=None, exist_ok=False, repo_type=None):
+            calls.append(("create", repo_id, private, exist_ok, repo_type))
+
+        def upload_folder(self, repo_id, folder_path, commit_message, revision=None, repo_type=None):
+            repo = cache / f"models--{repo_id.replace('/', '--')}"
+            commit = "0" * 39 + "1"
+            shutil.copytree(folder_path, repo / "snapshots" / commit)
+            (repo / "refs").mkdir()
+            (repo / "refs" / "main").write_text(commit)
+            calls.append(("upload", sorted(p.name for p in __import__("pathlib").Path(folder_path).iterdir())))
+            return f"local://{repo_id}@{commit}"
+
+    monkeypatch.setattr(huggingface_hub, "HfApi", LocalHub)
+    policy = _policy()
+    assert policy.push_to_hub("me/reach", private=True, token="t") == "local://me/reach@" + "0" * 39 + "1"
+    assert calls == [("token", "t"), ("create", "me/reach", True, True, "model"),
+                     ("upload", ["README.md", "config.json", "model.safetensors"])]
+    card = (cache / "models--me--reach" / "snapshots" / ("0" * 39 + "1") / "README.md").read_text()
+    assert "from_pretrained(\"me/reach\")" in card and "History 8" in card
+    env = {**__import__("os").environ, "HF_HUB_OFFLINE": "1", "HF_HUB_CACHE": str(cache)}
+    out = subprocess.run([sys.executable, "-c", FRESH, "me/reach"], capture_output=True, text=True, env=env,
+                         cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert torch.allclose(torch.tensor(eval(out.stdout.strip().splitlines()[-1])), _actions(policy).flatten())
+    # An id the cache does not hold, offline: one line naming it.
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    with pytest.raises(FileNotFoundError, match="me/other is no folder here and the hub gave no snapshot"):
+        CausalDiffusionPolicy.from_pretrained("me/other", cache_dir=cache)

@@ -744,8 +744,19 @@ def cmd_export_pretrained(args):
 
     if not Path(args.checkpoint).exists():
         raise CLIError(f"--checkpoint {args.checkpoint} does not exist")
-    folder = CausalDiffusionPolicy.load(args.checkpoint).save_pretrained(args.out)
+    policy = CausalDiffusionPolicy.load(args.checkpoint)
+    if args.push_to_hub:
+        from .pretrained import _hub, _looks_like_hub_id
+
+        if _hub() is None:
+            raise CLIError("--push-to-hub needs huggingface_hub: pip install 'cdp[import]'")
+        if not _looks_like_hub_id(args.push_to_hub):
+            raise CLIError(f"--push-to-hub {args.push_to_hub}: not a hub id (owner/name)")
+    folder = policy.save_pretrained(args.out)
     print(f"wrote {folder}: load it with CausalDiffusionPolicy.from_pretrained({str(folder)!r})")
+    if args.push_to_hub:
+        url = policy.push_to_hub(args.push_to_hub)
+        print(f"pushed to {args.push_to_hub} ({url}): CausalDiffusionPolicy.from_pretrained({args.push_to_hub!r})")
     return folder
 
 
@@ -892,6 +903,8 @@ def _parser():
                        "model.safetensors (its EMA weights), loaded by CausalDiffusionPolicy.from_pretrained")
     e.add_argument("--checkpoint", required=True, type=Path, help="a run's checkpoint.pt (or a policy.save file)")
     e.add_argument("--out", required=True, type=Path, help="the folder (refused if its config.json is not cdp's)")
+    e.add_argument("--push-to-hub", metavar="OWNER/NAME",
+                   help="also upload it to this hub repository (huggingface_hub and a login: hf auth login)")
 
     q = sub.add_parser("quickstart", help="demos -> train -> eval on MetaWorld reach, in minutes on a CPU")
     q.add_argument("--out", default="outputs/quickstart", type=Path, help="its data, run and results folder")

@@ -467,16 +467,27 @@ class CausalDiffusionPolicy(TensorDictSequential):
         return save_pretrained(self, folder)
 
     @classmethod
-    def from_pretrained(cls, folder, map_location="cpu") -> "CausalDiffusionPolicy":
-        """The policy :meth:`save_pretrained` wrote to ``folder``, in eval mode; nothing read can run code."""
-        from .pretrained import check_normalizer, read_pretrained
+    def from_pretrained(cls, folder, map_location="cpu", revision: str | None = None,
+                        cache_dir=None) -> "CausalDiffusionPolicy":
+        """The policy :meth:`save_pretrained` wrote to ``folder`` (or a hub id, ``owner/name``, through
+        huggingface_hub where installed), in eval mode; nothing read can run code."""
+        from .pretrained import check_normalizer, read_pretrained, resolve_pretrained
 
+        folder = resolve_pretrained(folder, revision=revision, cache_dir=cache_dir)
         config, weights = read_pretrained(folder, map_location)
         payload = {**config["policy"], "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
                    "state_dict": weights}
         policy = cls.from_payload(payload, source=str(folder))
         check_normalizer(policy, config, folder)
         return policy.to(map_location).eval()
+
+    def push_to_hub(self, repo_id: str, private: bool | None = None, token: str | None = None,
+                    commit_message: str = "Upload a cdp policy") -> str:
+        """Upload this policy to the hub as a pretrained folder with a model card (see
+        :func:`cdp.pretrained.push_to_hub`); :meth:`from_pretrained` takes ``repo_id`` back."""
+        from .pretrained import push_to_hub
+
+        return push_to_hub(self, repo_id, private=private, token=token, commit_message=commit_message)
 
     @classmethod
     def load(cls, path, config: CDPConfig | None = None, encoder=None, map_location="cpu") -> "CausalDiffusionPolicy":

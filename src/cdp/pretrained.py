@@ -13,6 +13,11 @@ off half-way leaves a folder whose checksum does not match, refused on load with
 line, never a policy with mismatched parts. Only those two files are written; a folder
 whose ``config.json`` is not cdp's is refused, and so is a second writer while one writes
 (a lock beside the folder, as ``cdp collect`` takes for a dataset).
+
+A hub id (``owner/name``) works where a folder does, through ``huggingface_hub`` where it is
+installed (``pip install 'cdp[import]'``): :func:`push_to_hub` uploads the two files and a
+model card, :func:`resolve_pretrained` downloads them into the hub's cache (or, with
+``HF_HUB_OFFLINE=1``, reads that cache only), and the same checks apply to what arrives.
 """
 from __future__ import annotations
 
@@ -24,7 +29,7 @@ import torch
 
 from .folders import run_lock, write_atomic, write_json_atomic
 
-__all__ = ["FORMAT", "check_normalizer", "read_pretrained", "save_pretrained"]
+__all__ = ["FORMAT", "check_normalizer", "push_to_hub", "read_pretrained", "resolve_pretrained", "save_pretrained"]
 
 FORMAT = "cdp.pretrained"
 VERSION = 1
@@ -82,6 +87,83 @@ def _save(policy, folder: Path) -> Path:
               "weights": {"file": WEIGHTS, "sha256": _sha256(folder / WEIGHTS)}}
     write_json_atomic(config_path, config)
     return folder
+
+
+def _hub():
+    try:
+        import huggingface_hub
+    except ImportError:
+        return None
+    return huggingface_hub
+
+
+def _looks_like_hub_id(name: str) -> bool:
+    parts = name.split("/")
+    return len(parts) == 2 and all(p and p not in (".", "..") and not p.startswith("~") for p in parts)
+
+
+def resolve_pretrained(name_or_folder, revision: str | None = None, cache_dir=None) -> Path:
+    """The local folder of a pretrained policy: ``name_or_folder`` itself where it is a folder here, else
+    a hub id's snapshot of ``config.json`` and ``model.safetensors`` (downloaded into the hub cache, or
+    read from it alone under ``HF_HUB_OFFLINE=1``). Errors name the id and say what is missing."""
+    folder = Path(name_or_folder)
+    if folder.is_dir() or not _looks_like_hub_id(str(name_or_folder)):
+        return folder
+    hub = _hub()
+    if hub is None:
+        raise FileNotFoundError(f"from_pretrained: {name_or_folder} is no folder here; as a hub id it needs "
+                                "huggingface_hub (pip install 'cdp[import]')")
+    try:
+        local = hub.snapshot_download(str(name_or_folder), revision=revision, cache_dir=cache_dir,
+                                      allow_patterns=[CONFIG, WEIGHTS])
+    except Exception as err:  # hub errors are many classes (offline, missing repo, auth, network)
+        raise FileNotFoundError(f"from_pretrained: {name_or_folder} is no folder here and the hub gave no "
+                                f"snapshot of it ({type(err).__name__}: {' '.join(str(err).split())[:200]})") from None
+    return Path(local)
+
+
+_CARD = """---
+library_name: cdp
+tags: [robotics, diffusion-policy, causal-diffusion-policy, torchrl]
+---
+# {repo_id}
+
+A Causal Diffusion Policy ({kind}) saved by [cdp](https://github.com/) : `config.json` (settings, specs,
+normaliser statistics) and `model.safetensors` (weights). Load it with
+
+```python
+from cdp import CausalDiffusionPolicy
+policy = CausalDiffusionPolicy.from_pretrained("{repo_id}")
+```
+
+History {history}, {n_valid} actions executed per step, width {d_model}, {n_layers} layers;
+observations: {obs}; {action_dim}-d actions.
+"""
+
+
+def push_to_hub(policy, repo_id: str, private: bool | None = None, token: str | None = None,
+                commit_message: str = "Upload a cdp policy", revision: str | None = None) -> str:
+    """Upload ``policy`` to the hub repository ``repo_id`` (made if it is new) as a pretrained folder
+    plus a model card; returns the commit's URL. Needs ``huggingface_hub`` and a login (``hf auth login``)."""
+    import tempfile
+
+    hub = _hub()
+    if hub is None:
+        raise ImportError("push_to_hub needs huggingface_hub (pip install 'cdp[import]')")
+    if not _looks_like_hub_id(repo_id):
+        raise ValueError(f"push_to_hub: {repo_id!r} is not a hub id (owner/name)")
+    api = hub.HfApi(token=token)
+    with tempfile.TemporaryDirectory(prefix="cdp-push-") as tmp:
+        folder = save_pretrained(policy, Path(tmp) / "policy")
+        cfg = policy.config
+        (folder / "README.md").write_text(_CARD.format(
+            repo_id=repo_id, kind="CDP" if cfg.history else "Diffusion Policy, history 0", history=cfg.history,
+            n_valid=cfg.n_valid, d_model=cfg.d_model, n_layers=cfg.n_layers, action_dim=policy.action_dim,
+            obs=", ".join(str(k) for k in policy.obs_shapes)))
+        api.create_repo(repo_id, private=private, exist_ok=True, repo_type="model")
+        info = api.upload_folder(repo_id=repo_id, folder_path=str(folder), commit_message=commit_message,
+                                 revision=revision, repo_type="model")
+    return str(getattr(info, "commit_url", info))
 
 
 def read_pretrained(folder, map_location="cpu") -> tuple[dict, dict]:
