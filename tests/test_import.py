@@ -216,6 +216,17 @@ def test_a_diffusion_policy_zarr_store_imports_every_value_and_trains(fmt, tmp_p
     out2 = tmp_path / "state_only"
     assert cli(["import", "--zarr", str(path), "--out", str(out2), "--obs-keys", "state"]) == 0
     train_without_env(out2, tmp_path, capsys)
+    # --map renames zarr arrays as it does LeRobot columns (a dotted name nests); bad targets refused.
+    mapped = tmp_path / "mapped"
+    assert cli(["import", "--zarr", str(path), "--out", str(mapped), "--obs-keys", "state", "img",
+                "--map", "state=observation", "img=pixels.front"]) == 0, capsys.readouterr().err
+    ds = DemoDataset.load(mapped)
+    assert ds.obs_keys == ["observation", ("pixels", "front")]
+    assert torch.equal(ds.frames["observation"], torch.from_numpy(np.concatenate([STATE, ENV_STATE[:, :3]], 1)))
+    for pairs, says in ((["state=action"], "keeps for the actions"), (["nope=x"], "--map nope: no such array")):
+        assert cli(["import", "--zarr", str(path), "--out", str(tmp_path / "bad"), "--map", *pairs]) == 2
+        err = capsys.readouterr().err
+        assert says in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "bad").exists(), err
 
 
 def test_a_robomimic_hdf5_file_imports_every_value_and_trains(tmp_path, capsys):
@@ -240,6 +251,10 @@ def test_a_robomimic_hdf5_file_imports_every_value_and_trains(tmp_path, capsys):
     assert int(ds.frames["success"].sum()) == len(LENGTHS)
     out2 = tmp_path / "low"
     assert cli(["import", "--hdf5", str(path), "--out", str(out2), "--obs-keys", "robot0_eef_pos", "object"]) == 0
+    mapped = tmp_path / "mapped"
+    assert cli(["import", "--hdf5", str(path), "--out", str(mapped), "--obs-keys", "robot0_eef_pos",
+                "--map", "robot0_eef_pos=agent_pos"]) == 0, capsys.readouterr().err
+    assert DemoDataset.load(mapped).obs_keys == ["agent_pos"]
     train_without_env(out2, tmp_path, capsys)
 
 

@@ -408,8 +408,8 @@ def cmd_import(args):
     if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
         raise CLIError(f"--out {args.out} exists and is not empty; cdp never writes over a folder's files")
     key_map = _key_pairs(args.map, "--map")
-    if key_map and not args.lerobot:
-        raise CLIError("--map renames LeRobot columns; zarr and HDF5 arrays keep their names (choose with --obs-keys)")
+    if key_map and args.minari:
+        raise CLIError("--map renames LeRobot columns and zarr / HDF5 arrays; Minari's keys are its env's")
     _check_dataset_out(args.out)
     if args.minari:
         ds, what = from_minari(args.minari, env=args.env, obs=args.obs or "state", local=args.local), f"Minari's {args.minari}"
@@ -418,9 +418,11 @@ def cmd_import(args):
                           revision=args.revision)
         what = f"LeRobot's {args.lerobot}"
     elif args.zarr:
-        ds, what = from_zarr(args.zarr, env=args.env, obs=args.obs or "state", obs_keys=args.obs_keys), f"{args.zarr}"
+        ds, what = from_zarr(args.zarr, env=args.env, obs=args.obs or "state", obs_keys=args.obs_keys,
+                                key_map=key_map), f"{args.zarr}"
     else:
-        ds, what = from_hdf5(args.hdf5, env=args.env, obs=args.obs or "state", obs_keys=args.obs_keys), f"{args.hdf5}"
+        ds, what = from_hdf5(args.hdf5, env=args.env, obs=args.obs or "state", obs_keys=args.obs_keys,
+                                key_map=key_map), f"{args.hdf5}"
     if args.env is not None:
         check_against_env(ds, args.env, ds.meta["obs"])
     ds.save(args.out)
@@ -432,20 +434,11 @@ def cmd_import(args):
 
 
 def _build_policy(dataset, model_cfg: dict, policy_kind: str, obs_frames_default=2, seed: int | None = None):
-    import torch
-    from torchrl.data import Composite, Unbounded
-
     from .policy import CausalDiffusionPolicy
 
     if policy_kind == "dp":
         model_cfg["history"] = 0
-    config = CDPConfig(**model_cfg)
-    shapes = {(tuple(k) if isinstance(k, list) else k): tuple(dataset.frames.get(tuple(k) if isinstance(k, list) else k).shape[1:])
-              for k in dataset.meta["obs_keys"]}
-    obs_spec = Composite({k: Unbounded(shape=(config.obs_frames, *s),
-                                       dtype=dataset.frames.get(k).dtype if dataset.frames.get(k).dtype == torch.uint8 else torch.float32)
-                          for k, s in shapes.items()})
-    return CausalDiffusionPolicy.from_specs(obs_spec, Unbounded(shape=(dataset.action_dim,)), config, seed=seed)
+    return CausalDiffusionPolicy.from_dataset(dataset, CDPConfig(**model_cfg), seed=seed)
 
 
 def cmd_train(args, extra_eval=None):
@@ -877,8 +870,8 @@ def _parser():
     i.add_argument("--obs", choices=_OBS_CHOICES, help="the observation type they give (default: pixels where "
                    "there are images, else state)")
     i.add_argument("--obs-keys", nargs="+", metavar="KEY", help="import only these observations (keys as the dataset names them; dotted = nested: observation.state)")
-    i.add_argument("--map", nargs="+", metavar="COLUMN=KEY", help="LeRobot: rename a column "
-                   "(observation.state=agent_pos; a dotted KEY is nested)")
+    i.add_argument("--map", nargs="+", metavar="COLUMN=KEY", help="rename a LeRobot column or a "
+                   "zarr / HDF5 array (observation.state=agent_pos, state=observation; a dotted KEY is nested)")
     i.add_argument("--revision", help="LeRobot: the hub revision (a tag, branch or commit)")
     i.add_argument("--local", action="store_true", help="Minari: read the local cache ($MINARI_DATASETS_PATH)")
     i.add_argument("--out", required=True, type=Path, help="the dataset folder to write (new or empty)")

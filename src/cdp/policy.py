@@ -222,6 +222,35 @@ class CausalDiffusionPolicy(TensorDictSequential):
 
     # -- construction --------------------------------------------------------
     @classmethod
+    def from_dataset(cls, dataset, config: CDPConfig | None = None, encoder=None,
+                     seed: int | None = None) -> "CausalDiffusionPolicy":
+        """Build a policy for a :class:`~cdp.data.DemoDataset`'s observations and actions, with no env:
+        the specs :meth:`from_specs` takes, read from the stored frames (``obs_frames`` of each).
+
+        Example:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from cdp import CDPConfig, CausalDiffusionPolicy
+            >>> from cdp.data import DemoDataset
+            >>> frames = TensorDict(observation=torch.randn(6, 5), action=torch.randn(6, 2),
+            ...                     episode=torch.zeros(6, dtype=torch.long), step=torch.arange(6), batch_size=[6])
+            >>> ds = DemoDataset(frames, {"obs_keys": ["observation"]})
+            >>> cfg = CDPConfig(history=4, chunk=4, n_valid=4, n_redundant=0, d_model=32, n_layers=1)
+            >>> CausalDiffusionPolicy.from_dataset(ds, cfg).obs_shapes
+            {'observation': (5,)}
+        """
+        from torchrl.data import Unbounded
+
+        config = config or CDPConfig()
+        spec = {}
+        for key in dataset.obs_keys:
+            column = dataset.frames.get(key)
+            spec[key] = Unbounded(shape=(config.obs_frames, *column.shape[1:]),
+                                  dtype=torch.uint8 if column.dtype == torch.uint8 else torch.float32)
+        return cls.from_specs(Composite(spec), Unbounded(shape=(dataset.action_dim,)), config, encoder=encoder,
+                              seed=seed)
+
+    @classmethod
     def from_specs(cls, observation_spec: Composite, action_spec, config: CDPConfig | None = None,
                    encoder=None, obs_keys=None, seed: int | None = None, sampler=None) -> "CausalDiffusionPolicy":
         """Build a policy for an env's specs, picking the encoder by the observation shapes.

@@ -156,6 +156,19 @@ def _pick(available: dict, obs_keys, where: str) -> dict:
     return {k: available[k] for k in obs_keys}
 
 
+def _renamed(columns: dict, key_map: dict | None, where: str) -> dict:
+    """Arrays renamed by ``key_map`` (``{"state": "observation"}``; a dotted target nests), as ``--map`` does for
+    every importer; an unknown source, or a target that would lose data or leak the actions, is refused."""
+    if not key_map:
+        return columns
+    unknown = [k for k in key_map if k not in columns]
+    if unknown:
+        raise DatasetError(f"{where}: --map {unknown[0]}: no such array (it has {sorted(columns)})")
+    names = {k: as_key(key_map[k]) if k in key_map else k for k in columns}
+    _check_targets(names, where)
+    return {names[k]: v for k, v in columns.items()}
+
+
 def check_against_env(ds: DemoDataset, env_name: str, obs: str, env_kwargs=None) -> None:
     """An imported dataset fits ``env_name``'s observations and actions (checked at import time)."""
     from ..envs import make_env, policy_observation_shapes
@@ -471,10 +484,11 @@ def _json_key(key):
 
 
 # -- Diffusion Policy's zarr --------------------------------------------------------------------------
-def from_zarr(path, env: str | None = None, obs: str = "state", obs_keys=None) -> DemoDataset:
+def from_zarr(path, env: str | None = None, obs: str = "state", obs_keys=None, key_map: dict | None = None) -> DemoDataset:
     """A Diffusion Policy replay buffer (``data/<key>``, ``data/action``, ``meta/episode_ends``; zarr
     format 2 as their files are, or 3) as a :class:`DemoDataset`. Every array of ``data`` but the
-    action becomes an observation of the same name (or those ``obs_keys`` names)."""
+    action becomes an observation of the same name (or those ``obs_keys`` names), renamed by ``key_map``
+    (``{"state": "observation"}``: the name an env gives)."""
     import numpy as np
 
     try:
@@ -505,15 +519,16 @@ def from_zarr(path, env: str | None = None, obs: str = "state", obs_keys=None) -
     arrays = {name: root["data"][name] for name in sorted(root["data"].array_keys())}
     available = {k: v for k, v in arrays.items() if k != "action"}
     columns = {k: _as_frames(np.asarray(v[:n])) for k, v in _pick(available, obs_keys, str(path)).items()}
+    columns = _renamed(columns, key_map, str(path))
     return _build(columns, _as_frames(np.asarray(arrays["action"][:n])).reshape(n, -1), lengths, None, str(path),
                   {"env": env, "obs": obs, "source": {"zarr": str(path)}, "expert": f"zarr:{path.name}"})
 
 
 # -- robomimic's HDF5 ---------------------------------------------------------------------------------
-def from_hdf5(path, env: str | None = None, obs: str = "state", obs_keys=None) -> DemoDataset:
+def from_hdf5(path, env: str | None = None, obs: str = "state", obs_keys=None, key_map: dict | None = None) -> DemoDataset:
     """A robomimic HDF5 file (``data/demo_<i>/actions``, ``data/demo_<i>/obs/<key>``) as a
     :class:`DemoDataset`, demos in robomimic's order (by ``i``); success from the demos' ``dones``
-    where recorded."""
+    where recorded. ``key_map`` renames observations as :func:`from_zarr`'s does."""
     import numpy as np
 
     try:
@@ -550,6 +565,6 @@ def from_hdf5(path, env: str | None = None, obs: str = "state", obs_keys=None) -
             actions.append(a.reshape(len(a), -1))
             lengths.append(len(a))
             dones.append(np.asarray(demo["dones"]).astype(bool) if "dones" in demo else np.zeros(len(a), bool))
-    columns = {k: _as_frames(np.concatenate(v)) for k, v in parts.items()}
+    columns = _renamed({k: _as_frames(np.concatenate(v)) for k, v in parts.items()}, key_map, str(path))
     return _build(columns, torch.from_numpy(np.concatenate(actions)), lengths, torch.from_numpy(np.concatenate(dones)),
                   str(path), {"env": env, "obs": obs, "source": {"hdf5": str(path)}, "expert": f"hdf5:{path.name}"})
