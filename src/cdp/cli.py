@@ -395,8 +395,8 @@ def _key_pairs(pairs, flag: str) -> dict:
 
 
 def cmd_import(args):
-    from .data import dataset_size_bytes
-    from .data.external import check_against_env, from_hdf5, from_lerobot, from_minari, from_zarr
+    from .data import DatasetError, dataset_size_bytes
+    from .data.external import check_against_env
 
     if args.env is not None:
         from .envs import _lookup
@@ -411,6 +411,26 @@ def cmd_import(args):
     if key_map and args.minari:
         raise CLIError("--map renames LeRobot columns and zarr / HDF5 arrays; Minari's keys are its env's")
     _check_dataset_out(args.out)
+    source = args.minari or args.lerobot or args.zarr or args.hdf5
+    try:
+        ds, what = _read_source(args, key_map)
+    except (CLIError, DatasetError, ImportError, MemoryError):
+        raise
+    except Exception as err:  # a format library's own error on a damaged file: one line naming the source
+        raise CLIError(f"{source}: cannot be imported ({type(err).__name__}: {' '.join(str(err).split())[:160]})") from None
+    if args.env is not None:
+        check_against_env(ds, args.env, ds.meta["obs"])
+    ds.save(args.out)
+    shapes = ", ".join(f"{k} {list(ds.frames.get(k).shape[1:])} {str(ds.frames.get(k).dtype).removeprefix('torch.')}"
+                       for k in ds.obs_keys)
+    print(f"imported {ds.n_episodes} episodes ({len(ds)} frames) of {what}: {shapes}; action "
+          f"[{ds.action_dim}]; {dataset_size_bytes(args.out) / 1e6:.1f} MB on disk at {args.out}")
+    return ds
+
+
+def _read_source(args, key_map):
+    from .data.external import from_hdf5, from_lerobot, from_minari, from_zarr
+
     if args.minari:
         ds, what = from_minari(args.minari, env=args.env, obs=args.obs or "state", local=args.local), f"Minari's {args.minari}"
     elif args.lerobot:
@@ -423,14 +443,7 @@ def cmd_import(args):
     else:
         ds, what = from_hdf5(args.hdf5, env=args.env, obs=args.obs or "state", obs_keys=args.obs_keys,
                                 key_map=key_map), f"{args.hdf5}"
-    if args.env is not None:
-        check_against_env(ds, args.env, ds.meta["obs"])
-    ds.save(args.out)
-    shapes = ", ".join(f"{k} {list(ds.frames.get(k).shape[1:])} {str(ds.frames.get(k).dtype).removeprefix('torch.')}"
-                       for k in ds.obs_keys)
-    print(f"imported {ds.n_episodes} episodes ({len(ds)} frames) of {what}: {shapes}; action "
-          f"[{ds.action_dim}]; {dataset_size_bytes(args.out) / 1e6:.1f} MB on disk at {args.out}")
-    return ds
+    return ds, what
 
 
 def _build_policy(dataset, model_cfg: dict, policy_kind: str, obs_frames_default=2, seed: int | None = None):
@@ -545,7 +558,7 @@ def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt, notes=
                         progress=not args.quiet, return_frames=obs == "pixels")
 
     logger = make_logger(args.logger, out, name=f"{args.policy}-{(env_name or 'data').replace('/', '_')}-{obs}")
-    run = {"env": env_name, "obs": obs, "data": str(args.data), "policy": args.policy, "preset": args.preset,
+    run = {"env": env_name, "obs": obs, "data": str(Path(args.data).resolve()), "policy": args.policy, "preset": args.preset,
            "eval_max_steps": eval_steps, "env_kwargs": env_kwargs, "data_fingerprint": dataset.fingerprint()}
     trainer = Trainer(policy, dataset, tcfg, out, eval_fn=eval_fn if eval_episodes else None, logger=logger,
                       run_info=run, progress=not args.quiet, claim_folder=False)  # claimed above
@@ -616,6 +629,38 @@ def cmd_eval(args):
         raise CLIError(f"--noise takes standard deviations >= 0, got {bad}")
     out = Path(args.json) if args.json else Path(args.checkpoint).with_suffix(".eval.json")
     _check_writable(out, "--json" if args.json else f"the results file {out} (beside the checkpoint; --json elsewhere)")
+    _check_results_file(out, "--json" if args.json else "the results file")
+    from .folders import run_lock
+
+    # One evaluation writes a results file at a time: a second one is refused now, never lost at the end.
+    with run_lock(out, path=out.parent / f".{out.name}.cdp-lock"):
+        return _eval(args, out)
+
+
+EVAL_FORMAT = "cdp.EvalResults"
+
+
+def _check_results_file(out: Path, what: str) -> None:
+    """A results file cdp may write: new, or one an earlier evaluation wrote (it says so); never a user's file."""
+    if not out.exists():
+        return
+    try:
+        theirs = json.loads(out.read_text())
+    except (ValueError, OSError, UnicodeDecodeError):
+        theirs = None
+    ours = isinstance(theirs, dict) and (theirs.get("format") == EVAL_FORMAT
+                                         or set(theirs) == {"checkpoint", "ran", "results"})  # before the format key
+    if not ours:
+        raise CLIError(f"{what} {out} exists and is not an evaluation cdp wrote; cdp does not write over it "
+                       "(--json PATH writes the results elsewhere)")
+
+
+def _eval(args, out: Path):
+    import torch
+
+    from .evaluate import evaluate, write_mp4
+    from .policy import CausalDiffusionPolicy, read_checkpoint
+
     ckpt = read_checkpoint(args.checkpoint)
     run = ckpt.get("run", {}) if isinstance(ckpt, dict) else {}
     if not isinstance(run.get("env_kwargs", {}), dict):
@@ -701,7 +746,8 @@ def cmd_eval(args):
               f"{r['mean_return']:.1f} | {r['mean_length']:.1f} |")
     from .folders import write_json_atomic
 
-    write_json_atomic(out, {"checkpoint": str(args.checkpoint), "ran": ran, "results": results})
+    _check_results_file(out, "--json" if args.json else "the results file")  # made while the episodes ran?
+    write_json_atomic(out, {"format": EVAL_FORMAT, "checkpoint": str(args.checkpoint), "ran": ran, "results": results})
     print(f"wrote {out}")
     return results
 
@@ -722,7 +768,14 @@ def cmd_history_use(args):
     if args.json:
         _check_writable(Path(args.json), "--json")
     policy = CausalDiffusionPolicy.load(args.checkpoint)
-    result = history_use(policy, DemoDataset.load(data), windows=args.windows, seed=args.seed, shift=args.shift)
+    dataset = DemoDataset.load(data)
+    recorded = run.get("data_fingerprint")
+    if recorded is not None and dataset.fingerprint() != recorded:
+        if args.data is None:  # the path as the run recorded it now names another dataset (or a changed one)
+            raise CLIError(f"{data} is not the dataset {args.checkpoint} was trained on (by its manifest's "
+                           "checksum); pass --data with that dataset, or --data to diagnose on this one")
+        print(f"note: {data} is not the dataset {args.checkpoint} was trained on (by checksum)")
+    result = history_use(policy, dataset, windows=args.windows, seed=args.seed, shift=args.shift)
     print(format_table(result))
     if args.json:
         from .folders import write_json_atomic

@@ -120,9 +120,7 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
     folder = Path(folder)
     if folder.is_symlink():  # replacing it would put a folder where the user's link was
         raise FolderError(f"export: {folder} is a symbolic link; give the folder it points to, or a new one")
-    if folder.exists() and not (folder / "export.json").exists() and any(folder.iterdir()):
-        raise FolderError(f"export: {folder} holds files and is not a cdp export (no export.json); give a new "
-                          "or an empty folder")
+    _check_replaceable(folder)
     # torch.export and AOTInductor keep process-wide state while tracing and compiling (two exports from two
     # threads at once failed inside torch), so a process exports one policy at a time.
     with _EXPORTING:
@@ -169,6 +167,36 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
         return folder
 
 
+_EXPORT_FILES = ("encode.pt2", "ar_step.pt2", "encode.aoti.pt2", "ar_step.aoti.pt2", "cdp_runtime.py", "export.json")
+
+
+def _check_replaceable(folder: Path) -> None:
+    """A folder an export may replace: new, empty, or an earlier export holding only the files its manifest
+    records (an export replaces the whole folder, so anything else in it would be deleted)."""
+    if not folder.exists():
+        return
+    if not folder.is_dir():
+        raise FolderError(f"export: {folder} is a file, not a folder")
+    names = sorted(p.name for p in folder.iterdir())
+    if not names:
+        return
+    if "export.json" not in names:
+        raise FolderError(f"export: {folder} holds files and is not a cdp export (no export.json); give a new "
+                          "or an empty folder")
+    try:
+        meta = json.loads((folder / "export.json").read_text())
+    except (ValueError, OSError):
+        meta = None
+    if not isinstance(meta, dict) or meta.get("format") != runtime.FORMAT:
+        raise FolderError(f"export: {folder / 'export.json'} is not a cdp export's; cdp replaces only its own "
+                          "exports: give a new or an empty folder")
+    recorded = set(meta["files"]) | {"export.json"} if isinstance(meta.get("files"), dict) else set(_EXPORT_FILES)
+    foreign = [n for n in names if n not in recorded or not (folder / n).is_file()]
+    if foreign:
+        raise FolderError(f"export: {folder / foreign[0]} is not a file cdp's export wrote, and replacing the "
+                          "export would delete it; move it out, or give another folder")
+
+
 def _write(folder: Path, parent: Path, encode, ar_step, meta: dict, obs: list, aot: bool) -> None:
     """The folder's files, written beside it and renamed into place (an earlier export moved aside first)."""
     work = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=parent))
@@ -182,7 +210,7 @@ def _write(folder: Path, parent: Path, encode, ar_step, meta: dict, obs: list, a
             torch.export.save(encode, str(work / "encode.pt2"))
             torch.export.save(ar_step, str(work / "ar_step.pt2"))
         shutil.copyfile(runtime.__file__, work / "cdp_runtime.py")
-        (work / "export.json").write_text(json.dumps(meta, indent=1))
+        (work / "export.json").write_text(json.dumps(runtime.seal(work, meta), indent=1))
         if aot:
             from .inference.kernels import AUTOTUNE, cpp_gemm_template
 
@@ -201,8 +229,9 @@ def _write(folder: Path, parent: Path, encode, ar_step, meta: dict, obs: list, a
                 log.warning("export: the AOTInductor packages' actions differ from the programs' by up to %.1e "
                             "over three AR steps (ExportedPolicy(..., aot=False) runs the programs)",
                             meta["aot_max_abs_diff"])
-            (work / "export.json").write_text(json.dumps(meta, indent=1))
+            (work / "export.json").write_text(json.dumps(runtime.seal(work, meta), indent=1))
         fsync_dir(work)
+        _check_replaceable(folder)  # again, under the lock: files added since the first check are kept
         if folder.exists():  # an earlier export: moved aside, then removed once the new one is in place
             old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=parent))
             os.replace(folder, old / folder.name)

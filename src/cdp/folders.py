@@ -104,7 +104,7 @@ class run_lock:
     def _owner(self) -> dict:
         try:
             owner = json.loads(self.path.read_text())
-            if not isinstance(owner, dict) or not isinstance(owner.get("pid"), int) or owner["pid"] <= 0:
+            if not isinstance(owner, dict) or not isinstance(owner.get("pid"), int) or not 0 < owner["pid"] < 2 ** 31:
                 raise ValueError("no process id")
             return owner
         except FileNotFoundError:

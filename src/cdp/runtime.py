@@ -21,21 +21,60 @@ exploration type, so the actions equal the policy's to float precision.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import pathlib
 
 import torch
 
-__all__ = ["ExportedPolicy", "FORMAT"]
+__all__ = ["ExportedPolicy", "FORMAT", "seal", "check_seal"]
 
 FORMAT = "cdp.Export/1"
 
 
-def load_program(folder: pathlib.Path, name: str, aot: bool = True):
-    """The callable ``name`` of an export folder: its AOTInductor package when there is one (and ``aot``), else
-    the program."""
+def _sha256(path: pathlib.Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _meta_digest(meta: dict) -> str:
+    body = {k: v for k, v in meta.items() if k != "seal"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def seal(folder: pathlib.Path, meta: dict) -> dict:
+    """``meta`` with its manifest: the SHA-256 of every file the export wrote (``files``) and of the
+    metadata itself (``seal``), so that a program, a weight or a setting changed afterwards is refused."""
+    folder = pathlib.Path(folder)
+    files = sorted(p.name for p in folder.iterdir() if p.is_file() and p.name != "export.json")
+    meta = {**meta, "files": {name: _sha256(folder / name) for name in files}}
+    return {**meta, "seal": _meta_digest(meta)}
+
+
+def check_seal(folder: pathlib.Path, meta: dict) -> None:
+    """The folder is the export its ``export.json`` describes: the metadata unedited, every recorded file
+    present with its recorded checksum. Raises ``ValueError`` naming the file at fault."""
+    where = pathlib.Path(folder) / "export.json"
+    if not isinstance(meta.get("files"), dict) or meta.get("seal") != _meta_digest(meta):
+        raise ValueError(f"ExportedPolicy: {where} was edited or is damaged (its seal does not match its "
+                         "contents); export the policy again")
+    for name, digest in meta["files"].items():
+        path = pathlib.Path(folder) / name
+        if pathlib.Path(name).name != name or not path.is_file():
+            raise ValueError(f"ExportedPolicy: {path} is missing; {where} records it (export the policy again)")
+        if _sha256(path) != digest:
+            raise ValueError(f"ExportedPolicy: {path} does not match the checksum {where} records (an edited, "
+                             "damaged or swapped file); export the policy again")
+
+
+def load_program(folder: pathlib.Path, name: str, aot: bool = True, files=None):
+    """The callable ``name`` of an export folder: its AOTInductor package when there is one (and ``aot``; and,
+    given the manifest's ``files``, when the export wrote it), else the program."""
     package = folder / f"{name}.aoti.pt2"
-    if aot and package.exists():
+    if aot and package.exists() and (files is None or package.name in files):
         compiled = torch._inductor.aoti_load_package(str(package))
         # A package reads each input with the strides it was traced with, whatever the tensor's own: a view
         # (a slice of the K/V cache, as earlier exports returned it) would be read wrongly.
@@ -86,12 +125,17 @@ class ExportedPolicy:
         meta_path = self.folder / "export.json"
         if not meta_path.exists():
             raise FileNotFoundError(f"ExportedPolicy: {meta_path} is missing; is {self.folder} a `cdp export` folder?")
-        self.meta = json.loads(meta_path.read_text())
-        if self.meta.get("format") != FORMAT:
-            raise ValueError(f"ExportedPolicy: {meta_path} has format {self.meta.get('format')!r}, this runtime reads "
+        try:
+            self.meta = json.loads(meta_path.read_text())
+        except ValueError as err:
+            raise ValueError(f"ExportedPolicy: {meta_path} is not valid JSON ({err}); export the policy again") from None
+        if not isinstance(self.meta, dict) or self.meta.get("format") != FORMAT:
+            got = self.meta.get("format") if isinstance(self.meta, dict) else type(self.meta).__name__
+            raise ValueError(f"ExportedPolicy: {meta_path} has format {got!r}, this runtime reads "
                              f"{FORMAT!r}; export the policy again with this cdp")
-        self.encode = load_program(self.folder, "encode", aot)
-        self.ar_step = load_program(self.folder, "ar_step", aot)
+        check_seal(self.folder, self.meta)
+        self.encode = load_program(self.folder, "encode", aot, self.meta["files"])
+        self.ar_step = load_program(self.folder, "ar_step", aot, self.meta["files"])
         self.deterministic = deterministic
         self.generator = torch.Generator().manual_seed(seed)
         self.reset()
@@ -116,16 +160,30 @@ class ExportedPolicy:
     def act(self, observation: dict) -> torch.Tensor:
         """The next action (B, A) in env units, for observations (B, obs_frames, *frame) keyed as the policy's."""
         m, s = self.meta, self.state
+        if not hasattr(observation, "keys"):
+            raise TypeError(f"ExportedPolicy.act: observation must be a dict of the keys {m['obs_keys']}, got a "
+                            f"{type(observation).__name__}")
         obs = []
         for key, shape in zip(m["obs_keys"], m["obs_shapes"]):
             name = key if isinstance(key, str) else tuple(key)
             if name not in observation:
                 raise KeyError(f"ExportedPolicy.act: no observation {name!r} (the policy reads {m['obs_keys']})")
-            x = torch.as_tensor(observation[name], dtype=torch.float32)
+            try:
+                x = torch.as_tensor(observation[name], dtype=torch.float32)
+            except (TypeError, ValueError, RuntimeError):
+                raise TypeError(f"ExportedPolicy.act: observation {name!r} is a {type(observation[name]).__name__}, "
+                                "not an array of numbers") from None
             if list(x.shape) != [m["batch"], m["obs_frames"], *shape]:
                 raise ValueError(f"ExportedPolicy.act: observation {name!r} has shape {list(x.shape)}, the export "
                                  f"takes {[m['batch'], m['obs_frames'], *shape]}")
             obs.append(x)
+        for name, x in zip(m["obs_keys"], obs):
+            # As CDPActor: a non-finite frame is refused before it reaches the history, the cache or the queue,
+            # where it would turn every later action into NaN.
+            bad = ~torch.isfinite(x).flatten(1).all(1)                        # (B,)
+            if bool(bad.any()):
+                raise FloatingPointError(f"ExportedPolicy.act: observation {name!r} of env {int(bad.nonzero()[0, 0])} "
+                                         "is not finite (NaN or inf); nothing was written to the policy's state")
         pos = self.step
         at_chunk = pos % m["chunk"] == 0
         if at_chunk:

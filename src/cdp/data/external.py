@@ -119,9 +119,25 @@ def _build(columns: dict, actions: torch.Tensor, lengths: list, success: torch.T
     episode = torch.repeat_interleave(torch.arange(len(lengths)), torch.tensor(lengths, dtype=torch.long))
     if actions.shape[0] != n:
         raise DatasetError(f"{where}: 'action' has {actions.shape[0]} frames, the episodes {n}")
+    if any(k <= 0 for k in lengths):
+        raise DatasetError(f"{where}: episode {next(i for i, k in enumerate(lengths) if k <= 0)} has no frames")
+    if actions.dim() != 2 or actions.shape[-1] == 0:
+        raise DatasetError(f"{where}: 'action' frames must be vectors of at least one number, got shape "
+                           f"{list(actions.shape[1:])}")
+    if not (actions.is_floating_point() or actions.dtype in (torch.int8, torch.int16, torch.int32, torch.int64)):
+        raise DatasetError(f"{where}: 'action' holds {actions.dtype} values, not numbers")
+    for key, value in list(columns.items()):
+        if value.dtype == torch.bool:  # a contact switch or the like: its values as 0.0 / 1.0
+            columns[key] = value = value.float()
+        if value[0].numel() == 0:
+            raise DatasetError(f"{where}: observation {key!r} has empty frames (shape {list(value.shape[1:])})")
     for key, value in {"action": actions, **columns}.items():
         if value.shape[0] != n:
             raise DatasetError(f"{where}: {key!r} has {value.shape[0]} frames, the episodes {n}")
+        if value.dtype == torch.float64 and bool((value.abs() > torch.finfo(torch.float32).max).any()):
+            i = int((value.abs() > torch.finfo(torch.float32).max).reshape(n, -1).any(-1).nonzero()[0, 0])
+            raise DatasetError(f"{where}: {key!r} holds values beyond float32's range in episode {int(episode[i])} "
+                               f"(frame {i}); cdp trains in float32")
         if value.is_floating_point():
             bad = ~torch.isfinite(value.reshape(n, -1)).all(-1)
             if bad.any():
@@ -154,6 +170,20 @@ def _pick(available: dict, obs_keys, where: str) -> dict:
     if missing:
         raise DatasetError(f"{where}: no observation {missing[0]!r} (it has {sorted(available)})")
     return {k: available[k] for k in obs_keys}
+
+
+def _check_size(where: str, arrays) -> None:
+    """The arrays' declared shapes fit in memory (a damaged header can declare petabytes): checked before
+    reading, as collect and train check theirs."""
+    import math
+
+    from ..folders import check_fits_memory
+
+    need = sum(math.prod(a.shape) * a.dtype.itemsize for a in arrays)
+    try:
+        check_fits_memory(need, f"importing {where} (its arrays declare {need / 1e9:.1f} GB)")
+    except ValueError as err:
+        raise DatasetError(str(err)) from None
 
 
 def _renamed(columns: dict, key_map: dict | None, where: str) -> dict:
@@ -228,6 +258,8 @@ def _check_targets(names: dict, where: str) -> None:
     target into the input: refused, naming both."""
     seen = {}
     for column, key in names.items():
+        if key == "" or (isinstance(key, tuple) and "" in key):
+            raise DatasetError(f"{where}: --map gives {column!r} an empty name; give KEY (a dotted KEY nests)")
         if key in RESERVED_KEYS or (isinstance(key, tuple) and key[0] in RESERVED_KEYS):
             raise DatasetError(f"{where}: --map puts {column!r} onto {key!r}, a key cdp keeps for "
                                f"{'the actions' if key == 'action' else 'its own bookkeeping'}; choose another name")
@@ -264,10 +296,26 @@ def _parquet_columns(files: list) -> dict:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pa.concat_tables([pq.read_table(f) for f in files])
+    tables = []
+    for f in files:
+        try:
+            tables.append(pq.read_table(f))
+        except (pa.ArrowException, OSError) as err:
+            raise DatasetError(f"{f}: not a readable parquet file ({' '.join(str(err).split())[:120]})") from None
+    for f, t in zip(files[1:], tables[1:]):
+        if t.schema != tables[0].schema:
+            diff = sorted(set(map(str, t.schema)) ^ set(map(str, tables[0].schema)))
+            raise DatasetError(f"{f}: its columns differ from {files[0].name}'s ({'; '.join(diff)[:160]})")
+    table = pa.concat_tables(tables)
+    if table.num_rows == 0:
+        raise DatasetError(f"{files[0].parent.parent}: the data files hold no rows")
     out = {}
     for name in table.column_names:
         col = table.column(name).combine_chunks()
+        if col.null_count:
+            row = int(np.flatnonzero(np.asarray(col.is_null()))[0])
+            raise DatasetError(f"{files[0].parent.parent}: column {name!r} is empty (null) in row {row}; cdp imports "
+                               "complete frames only")
         if pa.types.is_struct(col.type):      # an image feature: {"bytes": png/jpeg, "path": ...}
             out[name] = ("images", col.field("bytes").to_pylist())
             continue
@@ -275,18 +323,36 @@ def _parquet_columns(files: list) -> dict:
             continue
         values = col.to_numpy(zero_copy_only=False)
         if values.dtype == object:            # list<...> columns: one array per frame
-            values = np.stack([np.asarray(v) for v in values]) if len(values) else np.zeros((0,))
+            rows = [np.asarray(v) for v in values]
+            shapes = {r.shape for r in rows}
+            if len(shapes) > 1:
+                first = rows[0].shape
+                i = next(i for i, r in enumerate(rows) if r.shape != first)
+                raise DatasetError(f"{files[0].parent.parent}: column {name!r} has frames of different shapes (row 0 "
+                                   f"{list(first)}, row {i} {list(rows[i].shape)})")
+            values = np.stack(rows)
+        if values.dtype == object or values.dtype.kind in "USO":
+            raise DatasetError(f"{files[0].parent.parent}: column {name!r} holds {values.dtype} values, not numbers")
         out[name] = values
     return out
 
 
-def _decode_images(blobs: list):
+def _decode_images(blobs: list, where: str = "images"):
     import io
 
     import numpy as np
     from PIL import Image
 
-    return np.stack([np.asarray(Image.open(io.BytesIO(b)).convert("RGB")) for b in blobs])
+    frames = []
+    for i, b in enumerate(blobs):
+        try:
+            frames.append(np.asarray(Image.open(io.BytesIO(b)).convert("RGB")))
+        except Exception as err:  # PIL raises several classes for a damaged or unknown image
+            raise DatasetError(f"{where}: row {i} is not a decodable image ({type(err).__name__})") from None
+    if len({f.shape for f in frames}) > 1:
+        raise DatasetError(f"{where}: images of different sizes ({frames[0].shape} and "
+                           f"{next(f.shape for f in frames if f.shape != frames[0].shape)})")
+    return np.stack(frames)
 
 
 def _decode_video(folder: Path, info: dict, key: str, episodes: list, data: dict, v3: bool):
@@ -403,9 +469,16 @@ def from_lerobot(source: str, env: str | None = None, obs: str | None = None, ke
     import numpy as np
 
     folder = _lerobot_folder(source, revision)
-    info = json.loads((folder / "meta" / "info.json").read_text())
+    info_path = folder / "meta" / "info.json"
+    try:
+        info = json.loads(info_path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{info_path}: not valid JSON ({' '.join(str(err).split())[:120]})") from None
+    if not isinstance(info, dict) or not isinstance(info.get("features", {}), dict):
+        raise DatasetError(f"{info_path}: must be a JSON object with a 'features' table, got "
+                           f"{type(info).__name__ if not isinstance(info, dict) else 'features ' + repr(info['features'])[:60]}")
     version = str(info.get("codebase_version", "")).lstrip("v")
-    if not version or int(version.split(".")[0]) not in (2, 3):
+    if not version.split(".")[0].isdigit() or int(version.split(".")[0]) not in (2, 3):
         raise DatasetError(f"{folder / 'meta' / 'info.json'}: LeRobot format {info.get('codebase_version')!r}; "
                            "cdp reads v2.x and v3.x")
     v3 = int(version.split(".")[0]) >= 3
@@ -450,13 +523,15 @@ def from_lerobot(source: str, env: str | None = None, obs: str | None = None, ke
         if name in video_keys:
             value = _decode_video(folder, info, name, episodes, data, v3)
         elif isinstance(data[name], tuple):
-            value = _decode_images(data[name][1])
+            value = _decode_images(data[name][1], f"{folder}: column {name!r}")
         else:
             value = data[name]
         columns[key] = _as_frames(value)
     columns = _pick(columns, chosen, str(folder))
     ep = data["episode_index"].astype(np.int64)
-    _, lengths = np.unique(ep, return_counts=True)
+    ids, lengths = np.unique(ep, return_counts=True)
+    if "frame_index" in data:
+        _check_frame_indices(folder, ep, data["frame_index"].astype(np.int64), ids, lengths)
     success = torch.from_numpy(data["next.success"].astype(bool)) if "next.success" in data else None
     meta = {"env": env, "source": {"lerobot": str(source), "format": f"v{version}"}, "expert": f"lerobot:{source}",
             "fps": info.get("fps"), "source_columns": {json.dumps(_json_key(k)): c for c, k in names.items()}}
@@ -477,6 +552,25 @@ def from_lerobot(source: str, env: str | None = None, obs: str | None = None, ke
     for key, value in columns_extra.items():
         ds.frames.set(key, value)
     return ds
+
+
+def _check_frame_indices(folder: Path, ep, frame, ids, lengths) -> None:
+    """Each episode's frames, sorted, must be its frame_index 0, 1, ..., n - 1: a repeated index means two
+    episodes share one episode_index (they would be merged, interleaved), a gap a missing frame."""
+    import numpy as np
+
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    expected = np.arange(len(ep)) - np.repeat(starts, lengths)
+    wrong = np.flatnonzero(frame != expected)
+    if wrong.size:
+        i = int(wrong[0])
+        e = int(ep[i])
+        seen = frame[ep == e]
+        dup = np.flatnonzero(np.bincount(seen - seen.min()) > 1) + seen.min() if seen.size else []
+        why = (f"holds frame_index {int(dup[0])} more than once: two episodes share episode_index {e}; give each "
+               "its own index") if len(dup) else (f"has frame_index {sorted(set(seen.tolist()))[:4]}... where "
+                                                  f"0..{len(seen) - 1} are expected (a frame is missing)")
+        raise DatasetError(f"{folder}: episode_index {e} {why}")
 
 
 def _json_key(key):
@@ -511,14 +605,29 @@ def from_zarr(path, env: str | None = None, obs: str = "state", obs_keys=None, k
                            "data/action and meta/episode_ends)")
     if "action" not in root["data"]:
         raise DatasetError(f"{path}: no data/action")
-    ends = np.asarray(root["meta"]["episode_ends"][:]).astype(np.int64)
+    if not hasattr(root["meta"]["episode_ends"], "dtype"):
+        raise DatasetError(f"{path}: meta/episode_ends is a group, not an array of episode ends")
+    raw = np.asarray(root["meta"]["episode_ends"][:])
+    if raw.dtype.kind not in "iuf" or (raw.dtype.kind == "f" and not (raw == np.round(raw)).all()):
+        raise DatasetError(f"{path}: meta/episode_ends must hold whole numbers, got {raw.dtype} {raw.ravel()[:4].tolist()}")
+    ends = raw.astype(np.int64)
     if ends.size == 0 or (np.diff(ends) <= 0).any() or ends[0] <= 0:
         raise DatasetError(f"{path}: meta/episode_ends must increase from above 0, got {ends[:5].tolist()}...")
+    if ends.ndim != 1:
+        raise DatasetError(f"{path}: meta/episode_ends must be 1-d, got shape {list(ends.shape)}")
     lengths = np.diff(np.concatenate([[0], ends])).tolist()
     n = int(ends[-1])
     arrays = {name: root["data"][name] for name in sorted(root["data"].array_keys())}
+    for name, array in arrays.items():
+        if array.dtype.kind not in "biuf":
+            raise DatasetError(f"{path}: data/{name} holds {array.dtype} values, not numbers")
+        if array.shape[0] != n:  # past the data, or frames after the last episode's end
+            raise DatasetError(f"{path}: data/{name} has {array.shape[0]} frames but meta/episode_ends ends at {n}"
+                               f" ({'frames that lie in no episode' if array.shape[0] > n else 'episodes past the data'})")
     available = {k: v for k, v in arrays.items() if k != "action"}
-    columns = {k: _as_frames(np.asarray(v[:n])) for k, v in _pick(available, obs_keys, str(path)).items()}
+    picked = _pick(available, obs_keys, str(path))
+    _check_size(str(path), [arrays["action"], *picked.values()])
+    columns = {k: _as_frames(np.asarray(v[:n])) for k, v in picked.items()}
     columns = _renamed(columns, key_map, str(path))
     return _build(columns, _as_frames(np.asarray(arrays["action"][:n])).reshape(n, -1), lengths, None, str(path),
                   {"env": env, "obs": obs, "source": {"zarr": str(path)}, "expert": f"zarr:{path.name}"})
@@ -555,9 +664,29 @@ def from_hdf5(path, env: str | None = None, obs: str = "state", obs_keys=None, k
             for need in ("actions", "obs"):
                 if need not in demo:
                     raise DatasetError(f"{path}: data/{name} has no {need!r}")
+            _check_size(f"{path}: data/{name}", [demo["actions"], *(demo["obs"][k] for k in demo["obs"].keys()
+                                                                   if hasattr(demo["obs"][k], "shape"))])
             a = np.asarray(demo["actions"])
+            if a.dtype.kind not in "biuf":
+                raise DatasetError(f"{path}: data/{name}/actions holds {a.dtype} values, not numbers")
+            if len(a) == 0:
+                raise DatasetError(f"{path}: data/{name} has 0 frames; remove it or record it again")
+            if actions and a.reshape(len(a), -1).shape[1] != actions[0].shape[1]:
+                raise DatasetError(f"{path}: data/{name}/actions are {a.reshape(len(a), -1).shape[1]} wide, "
+                                   f"data/{demos[0]}'s {actions[0].shape[1]}")
             obs_group = {k: demo["obs"][k] for k in demo["obs"].keys()}
             chosen = _pick(obs_group, obs_keys, f"{path}: data/{name}/obs")
+            for k, v in chosen.items():  # per demo: a frame too many here and one too few there must not balance out
+                if not hasattr(v, "shape"):
+                    raise DatasetError(f"{path}: data/{name}/obs/{k} is a group, not an array")
+                if v.dtype.kind not in "biuf":
+                    raise DatasetError(f"{path}: data/{name}/obs/{k} holds {v.dtype} values, not numbers")
+                if parts.get(k) and v.shape[1:] != parts[k][0].shape[1:]:
+                    raise DatasetError(f"{path}: data/{name}/obs/{k} frames are {list(v.shape[1:])}, data/{demos[0]}'s "
+                                       f"{list(parts[k][0].shape[1:])}")
+                if v.shape[0] != len(a):
+                    raise DatasetError(f"{path}: data/{name}/obs/{k} has {v.shape[0]} frames, data/{name}/actions "
+                                       f"{len(a)}; each observation needs one action")
             if parts and set(chosen) != set(parts):
                 raise DatasetError(f"{path}: data/{name}/obs has {sorted(chosen)}, earlier demos {sorted(parts)}")
             for k, v in chosen.items():

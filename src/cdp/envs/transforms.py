@@ -328,6 +328,9 @@ class Blackout(_TemporalDegradation):
 def temporal_degradation(name: str, value: str, keys=None, seed: int = 0):
     """A temporal degradation from ``cdp eval --degrade NAME=VALUE`` (see :data:`TEMPORAL`)."""
     parts = value.split(",")
+    most = {"frozen": 2, "dropped": 1, "latency": 1, "blackout": 2}.get(name)
+    if most is not None and len(parts) > most:  # an extra part would be shown in the results but never used
+        raise ValueError(f"--degrade {name}={value}: takes {TEMPORAL[name].split(':')[0]}, got {len(parts)} parts")
     try:
         if name == "frozen":
             return FrozenSensor(keys, float(parts[0]), int(parts[1]) if len(parts) > 1 else 5, seed=seed)

@@ -1,0 +1,267 @@
+"""What a hostile or careless user gives the newer surfaces (exports and their runtime, importers, the
+history diagnostic, evaluation records): every case refused with one line, or handled, never data lost,
+mixed or silently wrong. Inputs are built here by small builders, never committed binaries."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from cdp import export_policy
+from cdp.cli import main as cli
+from cdp.folders import FolderError
+from test_export import OBS, actor_actions, make_policy
+
+
+# -- exports: a manifest of their own files, sealed -------------------------------------------------------
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    return export_policy(make_policy(), tmp_path_factory.mktemp("export") / "exported")
+
+
+def copy_of(exported, tmp_path, name="copy"):
+    return Path(shutil.copytree(exported, tmp_path / name))
+
+
+from pathlib import Path  # noqa: E402
+
+
+def test_export_never_deletes_files_it_did_not_write(exported, tmp_path):
+    policy = make_policy()
+    folder = copy_of(exported, tmp_path)
+    (folder / "notes.txt").write_text("mine")
+    (folder / "calib").mkdir()
+    with pytest.raises(FolderError, match="calib is not a file cdp.s export wrote"):
+        export_policy(policy, folder)
+    assert (folder / "notes.txt").read_text() == "mine" and (folder / "calib").is_dir()
+    other = tmp_path / "other-tool"
+    other.mkdir()
+    (other / "export.json").write_text(json.dumps({"format": "someone.else", "weights": "w.bin"}))
+    (other / "w.bin").write_bytes(b"\0" * 8)
+    with pytest.raises(FolderError, match="is not a cdp export's"):
+        export_policy(policy, other)
+    assert sorted(p.name for p in other.iterdir()) == ["export.json", "w.bin"]
+    export_policy(policy, copy_of(exported, tmp_path, "again"))  # an export of its own files alone is replaced
+
+
+@pytest.mark.parametrize("tamper, says", [
+    (lambda f: _edit_meta(f, n_valid=2), "export.json was edited or is damaged"),
+    (lambda f: _edit_meta(f, history=4), "export.json was edited or is damaged"),
+    (lambda f: _flip_byte(f / "ar_step.pt2"), "ar_step.pt2 does not match the checksum"),
+    (lambda f: (f / "encode.pt2").unlink(), "encode.pt2 is missing"),
+    (lambda f: (f / "export.json").write_text("{not json"), "export.json is not valid JSON"),
+])
+def test_an_edited_or_damaged_export_is_refused_with_one_line(exported, tmp_path, tamper, says):
+    from cdp.runtime import ExportedPolicy
+
+    folder = copy_of(exported, tmp_path)
+    tamper(folder)
+    with pytest.raises(ValueError, match=says) as err:
+        ExportedPolicy(folder)
+    assert len(str(err.value).splitlines()) == 1
+
+
+def test_a_program_from_another_export_is_refused(exported, tmp_path):
+    from cdp.runtime import ExportedPolicy
+
+    other = export_policy(make_policy(d_model=64), tmp_path / "other")
+    folder = copy_of(exported, tmp_path)
+    shutil.copyfile(other / "ar_step.pt2", folder / "ar_step.pt2")
+    with pytest.raises(ValueError, match="ar_step.pt2 does not match the checksum"):
+        ExportedPolicy(folder)
+    # A package dropped in beside an export that had none is never loaded: the manifest does not list it.
+    folder = copy_of(exported, tmp_path, "plus")
+    (folder / "ar_step.aoti.pt2").write_bytes(b"not a package")
+    assert ExportedPolicy(folder).act({"observation": torch.zeros(1, 2, OBS)}).shape == (1, 3)
+
+
+def _edit_meta(folder, **changes):
+    meta = json.loads((folder / "export.json").read_text())
+    (folder / "export.json").write_text(json.dumps({**meta, **changes}))
+
+
+def _flip_byte(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def test_the_runtime_and_the_actor_agree_on_a_non_finite_frame(exported):
+    """Both refuse the frame with an error naming the key and env; the state stays as before, so the
+    next finite frames give the actions a run without the bad frame gives."""
+    from cdp import CDPActor
+    from cdp.runtime import ExportedPolicy
+
+    policy = make_policy()
+    obs = torch.randn(10, 1, 2, OBS, generator=torch.Generator().manual_seed(3))
+    bad = obs[4].clone()
+    bad[0, -1, 2] = float("nan")
+    runtime = ExportedPolicy(exported)
+    got = []
+    for t in range(10):
+        if t == 4:
+            with pytest.raises(FloatingPointError, match="observation 'observation' of env 0 is not finite"):
+                runtime.act({"observation": bad})
+        got.append(runtime.act({"observation": obs[t]}))
+    clean = ExportedPolicy(exported)  # the same frames without the bad one: the same actions, bit for bit
+    assert torch.equal(torch.stack(got), torch.stack([clean.act({"observation": obs[t]}) for t in range(10)]))
+    actor = CDPActor(policy)
+    td = actor.make_tensordict_primer().primers.zero().expand(1).clone()
+    td.update({"observation": bad, "is_init": torch.ones(1, 1, dtype=torch.bool)})
+    with pytest.raises(FloatingPointError, match="observation 'observation' of env 0 is not finite"):
+        actor(td)
+
+
+@pytest.mark.parametrize("observation, says", [("abc", "must be a dict"), (None, "must be a dict"),
+                                               ({"observation": "abc"}, "is a str, not an array"),
+                                               ({"observation": None}, "is a NoneType, not an array")])
+def test_the_runtime_names_an_observation_of_the_wrong_kind(exported, observation, says):
+    from cdp.runtime import ExportedPolicy
+
+    with pytest.raises(TypeError, match=says):
+        ExportedPolicy(exported).act(observation)
+
+
+# -- importers: episodes by identity, per-episode lengths --------------------------------------------------
+def _lerobot_state_folder(root, episode_index, frame_index):
+    """A state-only LeRobot v3 folder with the given per-row episode and frame indices."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    n = len(episode_index)
+    (root / "meta").mkdir(parents=True)
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v3.0", "fps": 10, "features": {
+        "observation.state": {"dtype": "float32", "shape": [2]}, "action": {"dtype": "float32", "shape": [2]}}}))
+    values = np.arange(2 * n, dtype=np.float32).reshape(n, 2)
+    pq.write_table(pa.table({"observation.state": pa.array(list(values), type=pa.list_(pa.float32(), 2)),
+                             "action": pa.array(list(values), type=pa.list_(pa.float32(), 2)),
+                             "episode_index": np.asarray(episode_index), "frame_index": np.asarray(frame_index)}),
+                   root / "data" / "chunk-000" / "file-000.parquet")
+    return root
+
+
+@pytest.mark.parametrize("episode_index, frame_index, says", [
+    ([0, 0, 0, 1, 1, 1], [0, 1, 2, 0, 1, 2], None),                      # two episodes: fine
+    ([0, 0, 0, 0, 0, 0], [0, 1, 2, 0, 1, 2], "frame_index 0 more than once: two episodes share episode_index 0"),
+    ([0, 0, 0, 1, 1, 1], [0, 1, 3, 0, 1, 2], "a frame is missing"),
+])
+def test_lerobot_episodes_that_share_an_index_or_lack_a_frame_are_refused(tmp_path, capsys, episode_index,
+                                                                          frame_index, says):
+    src = _lerobot_state_folder(tmp_path / "src", episode_index, frame_index)
+    code = cli(["import", "--lerobot", str(src), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    if says is None:
+        assert code == 0, err
+        return
+    assert code == 2 and says in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_hdf5_demos_whose_lengths_balance_out_are_refused_not_shifted(tmp_path, capsys):
+    import h5py
+
+    path = tmp_path / "low_dim.hdf5"
+    with h5py.File(path, "w") as f:
+        f["data/demo_0/actions"] = np.zeros((4, 2), np.float32)
+        f["data/demo_0/obs/state"] = np.zeros((5, 3), np.float32)      # a frame too many ...
+        f["data/demo_1/actions"] = np.zeros((4, 2), np.float32)
+        f["data/demo_1/obs/state"] = np.zeros((3, 3), np.float32)      # ... and one too few: 8 = 8 in total
+    assert cli(["import", "--hdf5", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "data/demo_0/obs/state has 5 frames, data/demo_0/actions 4" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("frames, says", [(10, "frames that lie in no episode"), (6, "episodes past the data")])
+def test_zarr_frames_outside_the_episodes_are_named(tmp_path, capsys, frames, says):
+    import zarr
+
+    path = tmp_path / "replay.zarr"
+    root = zarr.open_group(str(path), mode="w", zarr_format=2)
+    root.create_group("data").create_array("state", data=np.zeros((frames, 3), np.float32))
+    root["data"].create_array("action", data=np.zeros((frames, 2), np.float32))
+    root.create_group("meta").create_array("episode_ends", data=np.array([4, 8], np.int64))
+    assert cli(["import", "--zarr", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert says in err and "ends at 8" in err and len(err.strip().splitlines()) == 1, err
+
+
+# -- the history diagnostic on the dataset its checkpoint trained on ------------------------------------------
+def test_history_use_refuses_another_dataset_at_the_recorded_path(reach_data, tmp_path, capsys, monkeypatch):
+    from helpers import TINY
+
+    data = tmp_path / "data"
+    shutil.copytree(reach_data, data)
+    run = tmp_path / "run"
+    monkeypatch.chdir(tmp_path)
+    assert cli(["train", "--data", "data", "--out", str(run), "--steps", "2", "--eval-episodes", "0", "--quiet",
+                "--set", *TINY]) == 0
+    # Another dataset now lies where the run's was (or, run from another folder, where its relative path points).
+    shutil.rmtree(data)
+    _other_dataset(reach_data, data)
+    capsys.readouterr()
+    assert cli(["history-use", "--checkpoint", str(run / "checkpoint.pt"), "--windows", "4"]) == 2
+    err = capsys.readouterr().err
+    assert "is not the dataset" in err and "by its manifest's checksum" in err and len(err.strip().splitlines()) == 1
+    # Given explicitly, another dataset is used, with a note.
+    assert cli(["history-use", "--checkpoint", str(run / "checkpoint.pt"), "--windows", "4", "--data",
+                str(data)]) == 0
+    assert "note:" in capsys.readouterr().out
+
+
+def _other_dataset(reach_data, out):
+    """The reach dataset with other actions: the same format and shapes, another checksum."""
+    from cdp.data import DemoDataset
+
+    ds = DemoDataset.load(reach_data)
+    frames = ds.frames.clone()
+    frames["action"] = frames["action"] * 0.5
+    DemoDataset(frames, dict(ds.meta)).save(out)
+
+
+# -- evaluation records ---------------------------------------------------------------------------------
+@pytest.fixture
+def checkpoint(reach_data, tmp_path):
+    from helpers import TINY
+
+    run = tmp_path / "run"
+    assert cli(["train", "--data", str(reach_data), "--out", str(run), "--steps", "2", "--eval-episodes", "0",
+                "--quiet", "--set", *TINY]) == 0
+    return run / "checkpoint.pt"
+
+
+def test_eval_never_writes_over_a_users_file_and_refuses_a_second_evaluation_at_once(checkpoint, tmp_path, capsys):
+    from cdp.folders import run_lock
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    shutil.copyfile(checkpoint, mine / "best.pt")
+    (mine / "best.eval.json").write_text("my notes\n")
+    capsys.readouterr()
+    args = ["eval", "--checkpoint", str(mine / "best.pt"), "--episodes", "1", "--max-steps", "3", "--quiet"]
+    assert cli(args) == 2
+    err = capsys.readouterr().err
+    assert "best.eval.json exists and is not an evaluation cdp wrote" in err and len(err.strip().splitlines()) == 1
+    assert (mine / "best.eval.json").read_text() == "my notes\n"
+    (mine / "best.eval.json").unlink()
+    assert cli(args) == 0
+    record = json.loads((mine / "best.eval.json").read_text())
+    assert record["format"] == "cdp.EvalResults" and record["results"][0]["episodes"] == 1
+    assert cli(args) == 0  # its own earlier results are replaced
+    # An evaluation of the same checkpoint already running: the second is refused before its episodes.
+    with run_lock(mine / "best.eval.json", path=mine / ".best.eval.json.cdp-lock"):
+        import subprocess
+        import sys
+
+        done = subprocess.run([sys.executable, "-m", "cdp", *args], capture_output=True, text=True)
+    assert done.returncode == 2 and "is in use by another cdp process" in done.stderr, done.stderr[-800:]
+
+
+def test_a_lock_naming_an_impossible_process_is_one_line(tmp_path):
+    from cdp.folders import FolderError, run_lock
+
+    (tmp_path / ".cdp-run.lock").write_text(json.dumps({"pid": 2 ** 70, "host": "h"}))
+    with pytest.raises(FolderError, match="not a cdp lock that can be read"):
+        with run_lock(tmp_path):
+            pass
