@@ -265,3 +265,219 @@ def test_a_lock_naming_an_impossible_process_is_one_line(tmp_path):
     with pytest.raises(FolderError, match="not a cdp lock that can be read"):
         with run_lock(tmp_path):
             pass
+
+
+# -- the importer suite: every damaged or odd file is exit 2, one line, no traceback ------------------------
+def _lerobot(root, info=None, columns=None, extra_file=None):
+    """A LeRobot v3 folder of 2 episodes x 3 frames; ``columns`` replaces or adds parquet columns."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (root / "meta").mkdir(parents=True)
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    text = info if isinstance(info, str) else json.dumps(info if info is not None else {
+        "codebase_version": "v3.0", "fps": 10, "features": {"observation.state": {"dtype": "float32", "shape": [2]},
+                                                           "action": {"dtype": "float32", "shape": [2]}}})
+    (root / "meta" / "info.json").write_text(text)
+    vec = pa.list_(pa.float32(), 2)
+    table = {"observation.state": pa.array([[float(i), 0.0] for i in range(6)], type=vec),
+             "action": pa.array([[0.0, float(i)] for i in range(6)], type=vec),
+             "episode_index": np.repeat([0, 1], 3), "frame_index": np.tile([0, 1, 2], 2)}
+    table.update(columns or {})
+    pq.write_table(pa.table(table), root / "data" / "chunk-000" / "file-000.parquet")
+    if extra_file is not None:
+        pq.write_table(pa.table(extra_file), root / "data" / "chunk-000" / "file-001.parquet")
+    return root
+
+
+def _png_column(blobs):
+    import pyarrow as pa
+
+    return pa.array([{"bytes": b, "path": None} for b in blobs],
+                    type=pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
+
+
+def _zarr(root, ends=None, arrays=None, ends_group=False):
+    import zarr
+
+    store = zarr.open_group(str(root), mode="w", zarr_format=2)
+    data = store.create_group("data")
+    for name, value in (arrays or {"state": np.zeros((6, 3), np.float32),
+                                   "action": np.zeros((6, 2), np.float32)}).items():
+        data.create_array(name, data=value)
+    meta = store.create_group("meta")
+    if ends_group:
+        meta.create_group("episode_ends")
+    else:
+        meta.create_array("episode_ends", data=np.asarray([3, 6] if ends is None else ends))
+    return root
+
+
+def _hdf5(path, demos):
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        for name, (actions, obs) in demos.items():
+            f[f"data/{name}/actions"] = actions
+            for k, v in obs.items():
+                f[f"data/{name}/obs/{k}"] = v
+    return path
+
+
+def _ragged():
+    import pyarrow as pa
+
+    return {"observation.state": pa.array([[0.0, 1.0]] * 5 + [[0.0]], type=pa.list_(pa.float32()))}
+
+
+def _nulls():
+    import pyarrow as pa
+
+    return {"observation.state": pa.array([[0.0, 1.0]] * 5 + [None], type=pa.list_(pa.float32()))}
+
+
+def _strings():
+    import pyarrow as pa
+
+    return {"action": pa.array([["a", "b"]] * 6, type=pa.list_(pa.string(), 2))}
+
+
+def _width0():
+    import pyarrow as pa
+
+    return {"action": pa.array([[]] * 6, type=pa.list_(pa.float32()))}
+
+
+def _huge():
+    import pyarrow as pa
+
+    return {"action": pa.array([[1e300, 0.0]] * 6, type=pa.list_(pa.float64(), 2))}
+
+
+def _schema_other():
+    import pyarrow as pa
+
+    return {"observation.state": pa.array([[0.0, 1.0]], type=pa.list_(pa.float64(), 2)),
+            "action": pa.array([[0.0, 1.0]], type=pa.list_(pa.float32(), 2)),
+            "episode_index": np.array([2]), "frame_index": np.array([0])}
+
+
+def _no_rows():
+    import pyarrow as pa
+
+    vec = pa.list_(pa.float32(), 2)
+    return {"observation.state": pa.array([], type=vec), "action": pa.array([], type=vec),
+            "episode_index": np.array([], np.int64), "frame_index": np.array([], np.int64)}
+
+
+LEROBOT_CASES = {
+    "json syntax": (dict(info="{nope"), "not valid JSON"),
+    "info a list": (dict(info="[1, 2]"), "must be a JSON object"),
+    "version string": (dict(info=json.dumps({"codebase_version": "vX", "features": {}})), "LeRobot format 'vX'"),
+    "ragged column": (dict(columns=None), None),  # filled below
+    "null values": (dict(), "is empty (null) in row 5"),
+    "string actions": (dict(), "holds"),
+    "zero-wide action": (dict(), "at least one number"),
+    "1e300 actions": (dict(), "beyond float32's range"),
+    "schema mismatch": (dict(), "its columns differ"),
+    "0 rows": (dict(), "hold no rows"),
+    "undecodable image": (dict(), "row 0 is not a decodable image"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(LEROBOT_CASES))
+def test_a_damaged_lerobot_folder_is_one_line(tmp_path, capsys, case):
+    build = {"ragged column": dict(columns=_ragged()), "null values": dict(columns=_nulls()),
+             "string actions": dict(columns=_strings()), "zero-wide action": dict(columns=_width0()),
+             "1e300 actions": dict(columns=_huge()), "schema mismatch": dict(extra_file=_schema_other()),
+             "0 rows": dict(columns=_no_rows()),
+             "undecodable image": dict(columns={"observation.image": _png_column([b"not a png"] * 6)})}
+    kwargs = build.get(case, LEROBOT_CASES[case][0])
+    says = LEROBOT_CASES[case][1] or "frames of different shapes"
+    src = _lerobot(tmp_path / "src", **kwargs)
+    _expect_refused(capsys, ["import", "--lerobot", str(src), "--out", str(tmp_path / "out")], says, tmp_path / "out")
+
+
+ZARR_CASES = {
+    "episode_ends 2-d": (dict(ends=[[3, 6]]), "must be 1-d"),
+    "episode_ends float": (dict(ends=[2.5, 6.0]), "whole numbers"),
+    "episode_ends a group": (dict(ends_group=True), "is a group"),
+    "string array": (dict(arrays={"state": np.array([["a"]] * 6), "action": np.zeros((6, 2), np.float32)}),
+                     "not numbers"),
+    "past the data": (dict(ends=[3, 9]), "episodes past the data"),
+    "trailing frames": (dict(ends=[3, 5]), "lie in no episode"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(ZARR_CASES))
+def test_a_damaged_zarr_store_is_one_line(tmp_path, capsys, case):
+    kwargs, says = ZARR_CASES[case]
+    src = _zarr(tmp_path / "replay.zarr", **kwargs)
+    _expect_refused(capsys, ["import", "--zarr", str(src), "--out", str(tmp_path / "out")], says, tmp_path / "out")
+
+
+HDF5_CASES = {
+    "a demo of 0 frames": ({"demo_0": (np.zeros((3, 2)), {"s": np.zeros((3, 4))}),
+                            "demo_1": (np.zeros((0, 2)), {"s": np.zeros((0, 4))})}, "data/demo_1 has 0 frames"),
+    "action widths differ": ({"demo_0": (np.zeros((3, 2)), {"s": np.zeros((3, 4))}),
+                              "demo_1": (np.zeros((3, 5)), {"s": np.zeros((3, 4))})}, "are 5 wide"),
+    "observation shapes differ": ({"demo_0": (np.zeros((3, 2)), {"s": np.zeros((3, 4))}),
+                                   "demo_1": (np.zeros((3, 2)), {"s": np.zeros((3, 6))})}, "frames are [6]"),
+    "string observations": ({"demo_0": (np.zeros((3, 2)), {"s": np.array([b"x"] * 3)})}, "not numbers"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(HDF5_CASES))
+def test_a_damaged_hdf5_file_is_one_line(tmp_path, capsys, case):
+    demos, says = HDF5_CASES[case]
+    src = _hdf5(tmp_path / "low_dim.hdf5", demos)
+    _expect_refused(capsys, ["import", "--hdf5", str(src), "--out", str(tmp_path / "out")], says, tmp_path / "out")
+
+
+def test_an_empty_mapped_key_and_a_boolean_state(tmp_path, capsys):
+    import pyarrow as pa
+
+    src = _lerobot(tmp_path / "src")
+    _expect_refused(capsys, ["import", "--lerobot", str(src), "--out", str(tmp_path / "out"), "--map",
+                             "observation.state="], "an empty name", tmp_path / "out")
+    # A boolean state (a contact switch) is imported as 0.0 / 1.0, so it trains.
+    flags = _lerobot(tmp_path / "flags", columns={"observation.state": pa.array([[True, False]] * 6,
+                                                                               type=pa.list_(pa.bool_(), 2))})
+    assert cli(["import", "--lerobot", str(flags), "--out", str(tmp_path / "ok")]) == 0, capsys.readouterr().err
+    from cdp.data import DemoDataset
+
+    state = DemoDataset.load(tmp_path / "ok").frames["observation", "state"]
+    assert state.dtype == torch.float32 and state[0].tolist() == [1.0, 0.0]
+
+
+def _expect_refused(capsys, argv, says, out):
+    capsys.readouterr()
+    assert cli(argv) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cdp: error: ") and says in lines[0], err
+    assert "Traceback" not in err and not out.exists()
+
+
+# -- runs, API --------------------------------------------------------------------------------------------
+def test_api_misuse_is_one_line(monkeypatch, tmp_path):
+    from collections import namedtuple
+
+    from cdp import CDPActor
+    from cdp.envs.transforms import temporal_degradation
+    from cdp.evaluate import evaluate
+
+    with pytest.raises(ValueError, match="use_cache=True needs an exact cache"):
+        CDPActor(make_policy(temporal_mask="causal"), use_cache=True)
+    assert CDPActor(make_policy(temporal_mask="causal")).use_cache is False
+    with pytest.raises(ValueError, match=r"n_envs \(3\) is more than episodes \(1\)"):
+        evaluate(make_policy(), "metaworld/reach", episodes=1, n_envs=3)
+    for value in ("frozen=0.1,5,9", "latency=3,zeros"):
+        name, v = value.split("=")
+        with pytest.raises(ValueError, match="parts"):
+            temporal_degradation(name, v)
+    Usage = namedtuple("Usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: Usage(10 ** 9, 10 ** 9, 1000))
+    with pytest.raises(FolderError, match="MB free; the export needs about"):
+        export_policy(make_policy(), tmp_path / "exported")
+    assert not (tmp_path / "exported").exists()

@@ -623,6 +623,8 @@ def cmd_eval(args):
     _at_least("--episodes", args.episodes, 1)
     _at_least("--video", args.video, 0)
     _at_least("--num-envs", args.num_envs, 1)
+    if args.num_envs > args.episodes:
+        raise CLIError(f"--num-envs {args.num_envs} is more than --episodes {args.episodes}: each env runs at least one episode")
     _at_least("--max-steps", args.max_steps, 1)
     bad = [n for n in args.noise if not (n >= 0 and n < float("inf"))]
     if bad:

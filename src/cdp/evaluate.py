@@ -76,6 +76,9 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     for name, value in (("episodes", episodes), ("n_envs", n_envs), ("max_steps", max_steps)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"evaluate: {name} must be a positive integer, got {value!r}")
+    if n_envs > episodes:  # each env runs the same number of episodes: more envs than episodes run extra ones
+        raise ValueError(f"evaluate: n_envs ({n_envs}) is more than episodes ({episodes}); each env runs at least one "
+                         "episode, so use n_envs <= episodes")
     from torchrl.collectors import Collector
     from torchrl.envs import ParallelEnv
     from tqdm.auto import tqdm

@@ -162,6 +162,13 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
         }
         parent = folder.resolve().parent
         parent.mkdir(parents=True, exist_ok=True)
+        # A full disk makes torch's archive writer abort the process: checked first. Each program holds its
+        # modules' weights, AOTInductor packages again as much.
+        weights = sum(t.numel() * t.element_size() for t in [*policy.parameters(), *policy.buffers()])
+        need, free = (2 + 2 * aot) * weights + (8 << 20), shutil.disk_usage(parent).free
+        if free < need:
+            raise FolderError(f"export: {parent} has {free / 1e6:.0f} MB free; the export needs about "
+                              f"{need / 1e6:.0f} MB")
         with run_lock(folder, path=parent / f".{folder.name}.cdp-lock"):  # a second export to it at once is refused
             _write(folder, parent, encode, ar_step, meta, obs, aot)
         return folder

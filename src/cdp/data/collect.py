@@ -247,7 +247,8 @@ def _collect(env_name, obs, episodes, seed, max_steps, out, keep_failures, max_a
         env.close()
     if len(kept) < need:
         raise RuntimeError(f"the expert of {env_name} succeeded in {len(kept)} of {attempts} episodes; "
-                           f"{need} were asked for" + (f" (the {have + len(kept)} kept are in {out})" if out else ""))
+                           f"{need} were asked for" + (f" (the {have + len(kept)} kept are in {out})"
+                                                       if out and have + len(kept) else " (nothing was written)"))
     rate = None if keep_failures else len(kept) / attempts
     if out is None:
         frames = torch.cat(kept) if len(kept) > 1 else kept[0]

@@ -611,10 +611,10 @@ def from_zarr(path, env: str | None = None, obs: str = "state", obs_keys=None, k
     if raw.dtype.kind not in "iuf" or (raw.dtype.kind == "f" and not (raw == np.round(raw)).all()):
         raise DatasetError(f"{path}: meta/episode_ends must hold whole numbers, got {raw.dtype} {raw.ravel()[:4].tolist()}")
     ends = raw.astype(np.int64)
-    if ends.size == 0 or (np.diff(ends) <= 0).any() or ends[0] <= 0:
-        raise DatasetError(f"{path}: meta/episode_ends must increase from above 0, got {ends[:5].tolist()}...")
     if ends.ndim != 1:
         raise DatasetError(f"{path}: meta/episode_ends must be 1-d, got shape {list(ends.shape)}")
+    if ends.size == 0 or (np.diff(ends) <= 0).any() or ends[0] <= 0:
+        raise DatasetError(f"{path}: meta/episode_ends must increase from above 0, got {ends[:5].tolist()}...")
     lengths = np.diff(np.concatenate([[0], ends])).tolist()
     n = int(ends[-1])
     arrays = {name: root["data"][name] for name in sorted(root["data"].array_keys())}
