@@ -467,7 +467,7 @@ def test_api_misuse_is_one_line(monkeypatch, tmp_path):
     from cdp.envs.transforms import temporal_degradation
     from cdp.evaluate import evaluate
 
-    with pytest.raises(ValueError, match="use_cache=True needs an exact cache"):
+    with pytest.warns(UserWarning, match="use_cache=True on temporal_mask='causal': this cache is not exact"):
         CDPActor(make_policy(temporal_mask="causal"), use_cache=True)
     assert CDPActor(make_policy(temporal_mask="causal")).use_cache is False
     with pytest.raises(ValueError, match=r"n_envs \(3\) is more than episodes \(1\)"):

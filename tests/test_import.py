@@ -364,3 +364,33 @@ def test_training_normalises_with_a_lerobot_datasets_own_statistics_in_either_mo
             ((ACTION.max(0) + ACTION.min(0)) / 2, (ACTION.max(0) - ACTION.min(0)) / 2)
         np.testing.assert_allclose(c.numpy(), expect[0], rtol=1e-5)
         np.testing.assert_allclose(s.numpy(), expect[1], rtol=1e-5)
+
+
+def test_a_dataset_written_as_a_dp3_zarr_reads_back_to_the_same_arrays(tmp_path, capsys):
+    """cdp export-data --zarr writes Diffusion Policy / DP3's layout (images [N, H, W, C] uint8,
+    meta/episode_ends); cdp import --zarr reads it back value for value, episodes included."""
+    import zarr
+    from tensordict import TensorDict
+
+    n = N
+    frames = TensorDict({"point_cloud": torch.from_numpy(RNG.normal(size=(n, 16, 3)).astype(np.float32)),
+                         "agent_pos": torch.from_numpy(STATE), "pixels": torch.from_numpy(IMAGE).permute(0, 3, 1, 2),
+                         "action": torch.from_numpy(ACTION), "episode": torch.from_numpy(EPISODE),
+                         "step": torch.from_numpy(FRAME), "success": torch.zeros(n, 1, dtype=torch.bool)},
+                        batch_size=[n])
+    DemoDataset(frames, {"obs_keys": ["point_cloud", "agent_pos", "pixels"]}).save(tmp_path / "data")
+    store = tmp_path / "dp3.zarr"
+    assert cli(["export-data", "--data", str(tmp_path / "data"), "--zarr", str(store), "--map", "agent_pos=state",
+                "pixels=img"]) == 0, capsys.readouterr().err
+    root = zarr.open_group(str(store), mode="r")
+    assert sorted(root["data"].array_keys()) == ["action", "img", "point_cloud", "state"]
+    assert root["data"]["img"].shape == (n, 8, 8, 3) and root["data"]["img"].dtype == np.uint8
+    assert root["meta"]["episode_ends"][:].tolist() == np.cumsum(LENGTHS).tolist()
+    assert cli(["import", "--zarr", str(store), "--out", str(tmp_path / "back"), "--map", "state=agent_pos",
+                "img=pixels"]) == 0, capsys.readouterr().err
+    back = DemoDataset.load(tmp_path / "back")
+    for key in ("point_cloud", "agent_pos", "pixels", "action", "episode", "step"):
+        assert torch.equal(back.frames[key], frames[key]), key
+    assert cli(["export-data", "--data", str(tmp_path / "data"), "--zarr", str(store)]) == 2   # never over a store
+    assert cli(["export-data", "--data", str(tmp_path / "data"), "--zarr", str(tmp_path / "x.zarr"),
+                "--map", "nope=state"]) == 2 and "not an observation" in capsys.readouterr().err

@@ -1,4 +1,5 @@
 """The policy as TensorDictModules: parts swapped by keys, the variants the config names, TorchRL conventions."""
+import warnings
 from pathlib import Path
 
 import pytest
@@ -161,7 +162,9 @@ def test_a_full_causal_cache_is_stale_and_cta_is_exact(small_config):
                 p.add_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
         runs = []
         for use_cache in (True, False):
-            actor = CDPActor(policy, use_cache=use_cache)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the causal mask's cache is inexact: what this test shows
+                actor = CDPActor(policy, use_cache=use_cache)
             td = actor.make_tensordict_primer().primers.zero()
             actions = []
             with set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -186,9 +186,10 @@ class CDPActor(TensorDictModuleBase):
         if use_cache is None:
             use_cache = policy.sampler.transformer.cache_exact
         elif use_cache and not policy.sampler.transformer.cache_exact:
-            raise ValueError(f"CDPActor: use_cache=True needs an exact cache, and this model's temporal_mask is "
-                             f"{policy.config.temporal_mask!r} (its cached actions would differ from the model's); "
-                             "use use_cache=False (or None: the cache where it is exact)")
+            # Kept possible (it is how the CTA ablation shows the stale cache), never silent.
+            warnings.warn(f"CDPActor: use_cache=True on temporal_mask={policy.config.temporal_mask!r}: this cache "
+                          "is not exact, so the actions drift from the model's; use_cache=None caches only where "
+                          "exact", stacklevel=2)
         self.policy = policy
         self.use_cache = use_cache
         self.check_finite = check_finite

@@ -808,6 +808,19 @@ def cmd_export_pretrained(args):
     return folder
 
 
+def cmd_export_data(args):
+    """A cdp dataset as a Diffusion Policy / DP3 zarr replay buffer (``cdp.data.to_zarr``)."""
+    from .data import DemoDataset, to_zarr
+
+    if args.zarr.exists():
+        raise CLIError(f"--zarr {args.zarr} exists; give a new path")
+    ds = DemoDataset.load(args.data)
+    out = to_zarr(ds, args.zarr, key_map=_key_pairs(args.map, "--map"))
+    print(f"wrote {out}: {ds.n_episodes} episodes ({len(ds)} frames) as data/<key>, data/action and "
+          "meta/episode_ends (`cdp import --zarr` reads it back)")
+    return out
+
+
 def cmd_export(args):
     """A checkpoint's encoder and cached AR step as programs that run with torch alone (see cdp.export)."""
     from .export import export_policy
@@ -947,6 +960,11 @@ def _parser():
     x.add_argument("--aot", action="store_true", help="also compile with AOTInductor (minutes)")
     x.add_argument("--device", help="the device the programs run on (default cpu)")
 
+    d = sub.add_parser("export-data", help="a dataset as a Diffusion Policy / DP3 zarr replay buffer")
+    d.add_argument("--data", required=True, type=Path, help="a cdp dataset folder")
+    d.add_argument("--zarr", required=True, type=Path, help="the zarr store to write (a new path)")
+    d.add_argument("--map", nargs="+", metavar="KEY=NAME", help="rename an observation (agent_pos=state: DP3's name)")
+
     e = sub.add_parser("export-pretrained", help="a checkpoint as a pretrained folder: config.json + "
                        "model.safetensors (its EMA weights), loaded by CausalDiffusionPolicy.from_pretrained")
     e.add_argument("--checkpoint", required=True, type=Path, help="a run's checkpoint.pt (or a policy.save file)")
@@ -977,6 +995,7 @@ def main(argv=None) -> int:
     try:
         {"collect": cmd_collect, "train": cmd_train, "eval": cmd_eval, "import": cmd_import,
          "history-use": cmd_history_use, "export": cmd_export, "export-pretrained": cmd_export_pretrained,
+         "export-data": cmd_export_data,
          "quickstart": cmd_quickstart}[args.command](args)
     except (CLIError, DatasetError, ValueError, KeyError, RuntimeError, FloatingPointError, OSError, ImportError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err

@@ -633,6 +633,75 @@ def from_zarr(path, env: str | None = None, obs: str = "state", obs_keys=None, k
                   {"env": env, "obs": obs, "source": {"zarr": str(path)}, "expert": f"zarr:{path.name}"})
 
 
+def to_zarr(dataset: DemoDataset, out, key_map: dict | None = None) -> Path:
+    """Write ``dataset`` as a Diffusion Policy / DP3 replay buffer: ``data/<key>`` (one row a frame),
+    ``data/action`` and ``meta/episode_ends`` (zarr format 2, as those projects write it), so that a
+    dataset made here trains in Diffusion Policy, DP3 or the official CDP code. Images are written
+    ``[N, H, W, C]`` uint8 (their layout); everything else as stored. ``key_map`` renames
+    (``{"agent_pos": "state"}``: DP3's name for the robot state; a nested key is written dotted
+    unless renamed). :func:`from_zarr` reads it back to the same arrays. Written beside ``out``
+    and renamed into place, so an interrupted write leaves nothing; ``out`` must not exist.
+
+    Example:
+        >>> import tempfile, torch
+        >>> from pathlib import Path
+        >>> from tensordict import TensorDict
+        >>> from cdp.data import DemoDataset, from_zarr, to_zarr
+        >>> frames = TensorDict(agent_pos=torch.randn(5, 4), action=torch.randn(5, 2),
+        ...                     episode=torch.tensor([0, 0, 0, 1, 1]), step=torch.tensor([0, 1, 2, 0, 1]),
+        ...                     batch_size=[5])
+        >>> ds = DemoDataset(frames, {"obs_keys": ["agent_pos"]})
+        >>> path = to_zarr(ds, Path(tempfile.mkdtemp()) / "demo.zarr", key_map={"agent_pos": "state"})
+        >>> back = from_zarr(path, key_map={"state": "agent_pos"})
+        >>> torch.equal(back.frames["agent_pos"], frames["agent_pos"]), back.n_episodes
+        (True, 2)
+    """
+    import os
+    import shutil
+    import tempfile
+
+    import numpy as np
+
+    try:
+        import zarr
+    except ImportError:
+        raise DatasetError("writing zarr stores needs zarr: pip install 'cdp[import]'") from None
+    out = Path(out)
+    if out.exists():
+        raise DatasetError(f"{out} exists; cdp writes a zarr store only where nothing is")
+    key_map = dict(key_map or {})
+    names = {}
+    for key in dataset.obs_keys:
+        spelled = ".".join(key) if isinstance(key, tuple) else key
+        names[key] = key_map.pop(spelled, spelled)
+    if key_map:
+        raise DatasetError(f"--map {next(iter(key_map))}: not an observation of the dataset ({dataset.obs_keys})")
+    clash = [n for n in names.values() if n == "action"] or [n for n in names.values()
+                                                             if list(names.values()).count(n) > 1]
+    if clash:
+        raise DatasetError(f"{out}: two arrays would be named {clash[0]!r}; rename with --map")
+    episode = dataset.frames.get("episode")
+    starts = torch.nonzero(torch.cat([torch.tensor([True]), episode[1:] != episode[:-1]])).flatten()
+    ends = torch.cat([starts[1:], torch.tensor([len(dataset)])]).numpy().astype(np.int64)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        root = zarr.open_group(str(tmp / "store"), mode="w", zarr_format=2)
+        data = root.create_group("data")
+        for key, name in names.items():
+            value = dataset.frames.get(key)
+            if value.dim() == 4 and value.shape[1] in (1, 3):          # [N, C, H, W] -> their [N, H, W, C]
+                value = value.permute(0, 2, 3, 1)
+            data.create_array(name, data=np.ascontiguousarray(value.numpy()), chunks=(min(len(value), 1000),
+                                                                                     *value.shape[1:]))
+        data.create_array("action", data=dataset.frames.get("action").numpy())
+        root.create_group("meta").create_array("episode_ends", data=ends)
+        os.replace(tmp / "store", out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
 # -- robomimic's HDF5 ---------------------------------------------------------------------------------
 def from_hdf5(path, env: str | None = None, obs: str = "state", obs_keys=None, key_map: dict | None = None) -> DemoDataset:
     """A robomimic HDF5 file (``data/demo_<i>/actions``, ``data/demo_<i>/obs/<key>``) as a
