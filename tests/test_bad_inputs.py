@@ -481,3 +481,16 @@ def test_api_misuse_is_one_line(monkeypatch, tmp_path):
     with pytest.raises(FolderError, match="MB free; the export needs about"):
         export_policy(make_policy(), tmp_path / "exported")
     assert not (tmp_path / "exported").exists()
+
+
+def test_an_encoder_of_the_wrong_width_is_refused_at_construction():
+    from torchrl.data import Bounded, Composite, Unbounded
+
+    from cdp import CDPConfig, CausalDiffusionPolicy
+    from cdp.modules import StateEncoder
+
+    cfg = CDPConfig(history=8, chunk=4, n_valid=4, n_redundant=2, d_model=32, n_layers=1)
+    with pytest.raises(ValueError, match=r"the encoder StateEncoder .* tokens 48 wide, but the sampler's d_model "
+                                         r"is 32; build the encoder with width 32"):
+        CausalDiffusionPolicy.from_specs(Composite(observation=Unbounded(shape=(2, OBS))), Bounded(-1, 1, shape=(3,)),
+                                         cfg, encoder=StateEncoder({"observation": (OBS,)}, d_model=48))
