@@ -21,13 +21,13 @@ model card, :func:`resolve_pretrained` downloads them into the hub's cache (or, 
 """
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
 import torch
 
 from .folders import run_lock, write_atomic, write_json_atomic
+from .runtime import _sha256  # the runtime's own: it imports torch alone, so it cannot import ours
 
 __all__ = ["FORMAT", "check_normalizer", "push_to_hub", "read_pretrained", "resolve_pretrained", "save_pretrained"]
 
@@ -35,14 +35,6 @@ FORMAT = "cdp.pretrained"
 VERSION = 1
 CONFIG = "config.json"
 WEIGHTS = "model.safetensors"
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _normalizer_stats(policy) -> dict:
