@@ -494,3 +494,35 @@ def test_an_encoder_of_the_wrong_width_is_refused_at_construction():
                                          r"is 32; build the encoder with width 32"):
         CausalDiffusionPolicy.from_specs(Composite(observation=Unbounded(shape=(2, OBS))), Bounded(-1, 1, shape=(3,)),
                                          cfg, encoder=StateEncoder({"observation": (OBS,)}, d_model=48))
+
+
+def test_a_second_optimize_call_keeps_the_first_ones_graphs_and_the_actor_reuses_them(caplog, monkeypatch):
+    """``optimize_for_inference((1,))`` then ``((2,))`` keeps batch 1's graphs (it used to compile anew and drop
+    them), and the actor's first steps at either batch compile nothing: called outside ``no_grad`` (its
+    encoder's tokens then require grad) it used to stall at its first step, unlogged, on guards the warm-up
+    did not match. New weights since the first call compile every earlier batch size again."""
+    import logging
+
+    from torch._dynamo.utils import counters
+
+    from cdp.inference import compile as compile_
+
+    policy = make_policy(d_model=16, n_layers=1, n_heads=2, num_inference_steps=2)
+    obs = torch.randn(3, 2, 2, OBS)
+    eager = {B: actor_actions(policy, obs[:, :B], resets={0}, batch=B) for B in (1, 2)}
+    with caplog.at_level(logging.INFO, logger="cdp"):
+        policy.optimize_for_inference(batch_sizes=(1,), threads=1)
+        policy.optimize_for_inference(batch_sizes=(2,), threads=1)
+    assert "batch size(s) [1] kept, [2] compiled now" in caplog.text
+    graphs = counters["stats"]["unique_graphs"]
+    for B in (2, 1):
+        got = actor_actions(policy, obs[:, :B], resets={0}, batch=B)  # not under no_grad, as a user may call it
+        assert counters["stats"]["unique_graphs"] == graphs, f"batch {B}: the actor's first steps compiled again"
+        torch.testing.assert_close(got, eager[B], atol=1e-5, rtol=0)
+
+    warmed = []
+    monkeypatch.setattr(compile_.harness, "steady_ar_step", lambda s, batch, **kw: lambda: warmed.append(batch))
+    with torch.no_grad():
+        next(policy.sampler.parameters()).mul_(1.01)  # in place, as load_state_dict writes
+    policy.optimize_for_inference(batch_sizes=(4,), threads=1)
+    assert sorted(warmed) == [1, 2, 4], "new weights: frozen graphs of the old ones must not be kept"

@@ -125,6 +125,15 @@ def optimize(sampler, dtype: torch.dtype | str | None = None, batch_sizes=(), n_
     compiles and how long it took, and a shape past the recompile limit
     warns that it runs eager (the count is this sampler's own: the
     graphs each shape needs, against ``torch._dynamo.config.recompile_limit``).
+    A second call with the same dtype and threads on unchanged weights keeps
+    every graph made so far and compiles only the new batch sizes
+    (``threads="auto"`` keeps the count the first call chose); after new
+    weights (``load_state_dict``, an optimiser step) or other settings, the
+    batch sizes compiled so far compile again with the new ones, since the
+    frozen graphs hold the old weights. The inputs a compiled step gets are
+    copied to one layout (no grad, fresh strides) first: Dynamo guards on
+    both, and an actor called outside ``no_grad`` would otherwise compile
+    again, silently, at its first step.
     """
     if not (dtype in (None, torch.float32, torch.bfloat16, torch.float16) or dtype == "auto"):
         raise ValueError("optimize_for_inference: dtype must be float32, bfloat16, float16 or 'auto', "
@@ -134,6 +143,17 @@ def optimize(sampler, dtype: torch.dtype | str | None = None, batch_sizes=(), n_
     if dtype == "auto":
         return optimize_either(sampler, batch_sizes, n_tokens, threads)
     sampler.eval()
+    batch_sizes = tuple(batch_sizes)
+    if sampler._compiled is not None:
+        kept = _extend(sampler, dtype, batch_sizes, n_tokens, threads)
+        if kept is not None:
+            return kept
+        # Settings or weights changed: the earlier call's batch sizes compile again, with the new ones.
+        earlier = sorted({key[0] for key in sampler._graphs} - set(batch_sizes))
+        if earlier:
+            log.info("optimize_for_inference: compiling batch size(s) %s again (compiled by an earlier call, "
+                     "whose graphs the new settings or weights replace)", earlier)
+        batch_sizes = batch_sizes + tuple(earlier)
     stale = warn_stale_patches()  # a newer torch than the patches were written for: each one that no longer fits
     # Dynamo keeps its graphs, and counts them against the recompile limit, per code object: with the
     # class's own ``_denoise`` every optimised sampler in a process shared 8 graphs, and the third or so
@@ -193,12 +213,44 @@ def optimize(sampler, dtype: torch.dtype | str | None = None, batch_sizes=(), n_
     sampler._autocast_dtype = dtype if autocast else None
     sampler._graphs = {}  # shape of a sample call -> the graphs it needs (Dynamo keeps them per code object)
     sampler._threads = torch.get_num_threads()  # Dynamo guards on it: the graphs below are valid at this count
+    sampler._frozen = _fingerprint(sampler)  # the weights the graphs hold (a later call compares)
     for batch in batch_sizes:  # the path CDPActor takes by default: cached when the cache is exact
         harness.steady_ar_step(sampler, batch, use_cache=sampler.transformer.cache_exact, n_tokens=n_tokens)()
     return sampler
 
 
-OPTIMISED = ("_compiled", "_inductor", "_autocast_dtype", "_graphs", "_threads")  # what optimize() sets on a sampler
+OPTIMISED = ("_compiled", "_inductor", "_autocast_dtype", "_graphs", "_threads", "_frozen")  # set by optimize()
+
+
+def _fingerprint(sampler):
+    """Which tensors, at which in-place version, a frozen step was compiled from: loading a state dict or an
+    optimiser step bumps ``_version``, moving the module changes the storage."""
+    return tuple((id(t), t.data_ptr(), t._version) for t in sampler.state_dict(keep_vars=True).values())
+
+
+def _extend(sampler, dtype, batch_sizes, n_tokens: int, threads):
+    """A second call on an optimised sampler with its dtype, threads and weights: keep its graphs, add shapes.
+
+    Recompiling would throw away every graph the first call made (a new compiled function has an empty
+    Dynamo cache), and a shape compiled lazily then stalls its first step again. Returns None (compile anew)
+    when the settings differ or the weights changed since (frozen weights would be stale).
+    """
+    autocast = dtype in (torch.bfloat16, torch.float16)
+    if threads == "auto":
+        threads = sampler._threads  # chosen by the first call: its graphs are valid at that count
+    elif threads is None:
+        threads = torch.get_num_threads()
+    if ((dtype if autocast else None) != sampler._autocast_dtype or int(threads) != sampler._threads
+            or getattr(sampler, "_frozen", None) != _fingerprint(sampler)):
+        return None
+    torch.set_num_threads(sampler._threads)
+    compiled = sorted({key[0] for key in sampler._graphs})
+    new = [b for b in dict.fromkeys(batch_sizes) if b not in compiled]
+    log.info("optimize_for_inference: already optimised at %d thread(s) with these weights; batch size(s) %s "
+             "kept, %s compiled now", sampler._threads, compiled or "none", new or "none")
+    for batch in new:
+        harness.steady_ar_step(sampler, batch, use_cache=sampler.transformer.cache_exact, n_tokens=n_tokens)()
+    return sampler
 
 
 def optimize_either(sampler, batch_sizes, n_tokens: int, threads):

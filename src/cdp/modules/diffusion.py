@@ -238,6 +238,10 @@ class DiffusionSampler(TensorDictModuleBase):
         cfg = self.config
         B = obs_tokens.shape[0]
         L = history_mask.shape[1]
+        # A compiled step's graphs are guarded on their inputs' strides and requires_grad: an actor called
+        # outside no_grad (its encoder's tokens require grad) or handing in another view of its chunk tokens
+        # would compile again, silently, at its first step, although optimize_for_inference compiled that shape.
+        obs_tokens, history, history_obs_tokens = (t.detach() for t in (obs_tokens, history, history_obs_tokens))
         if noise is None:
             noise = initial_noise((B, cfg.horizon, self.action_dim), obs_tokens, generator)
         x = noise
@@ -268,7 +272,12 @@ class DiffusionSampler(TensorDictModuleBase):
             mask = net.attention_mask(history_mask, history[:, :0], noise)
         n_obs = history_obs_tokens.shape[1]  # all L/c chunks, or (cached) only the newest n_new/c ones
         empty_hist = history[:, :0]
-        empty_obs = history_obs_tokens[:, :0]
+        if past_kv is not None:
+            # A copy, not a view: Dynamo guards on strides, of size-1 dims too, and a view's depend on how many
+            # chunks the caller kept (contiguous() returns a batch-1 view as it is).
+            newest_obs = history_obs_tokens[:, n_obs - n_new // cfg.chunk:].clone(
+                memory_format=torch.contiguous_format)                      # (B, n_new/c, T_mem, D)
+            empty_obs = newest_obs[:, :0]
         with settings():
             for i in range(len(timesteps)):
                 if past_kv is None:
@@ -276,8 +285,7 @@ class DiffusionSampler(TensorDictModuleBase):
                                    step, None, memory[i], mask, False)
                 elif i == 0:
                     x, new = denoise(x, a_t[i], a_prev[i], obs_tokens, history[:, L - n_new:], history_mask,
-                                     history_obs_tokens[:, n_obs - n_new // cfg.chunk:], step, past_kv, memory[i],
-                                     first_mask, True)
+                                     newest_obs, step, past_kv, memory[i], first_mask, True)
                     # In the step's dtype from here on: later steps read the cache as they compute, with no cast.
                     kv = torch.cat([past_kv.to(new.dtype), new], dim=-2)      # (B, layers, 2, H, L, d)
                 else:
