@@ -713,14 +713,19 @@ def _eval(args, out: Path):
         if args.logger != "none" else None
     if args.optimize:
         # Compiled for the batch the collector steps (one row an env), so no episode waits on a compile.
-        dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16, "auto": "auto"}[args.optimize]
-        policy.optimize_for_inference(dtype, batch_sizes=(args.num_envs,))
+        dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16, "auto": "auto", "int8": None}[args.optimize]
+        try:
+            policy.optimize_for_inference(dtype, batch_sizes=(args.num_envs,),
+                                          weights="int8" if args.optimize == "int8" else None)
+        except ValueError as error:  # int8 where this torch or device has no int8 matmul
+            raise CLIError(f"--optimize {args.optimize}: {error}") from None
     # What the episodes really ran: the device, the step's dtype, compiled or eager, the threads, and the ISA
     # level torch's CPU kernels ran at, with the environment's caps on it (ATEN_CPU_CAPABILITY and the like).
     from .inference import isa_caps
 
     ran = {"device": str(policy.device), "compute_dtype": str(policy.sampler.compute_dtype).removeprefix("torch."),
-           "optimize": args.optimize, "threads": torch.get_num_threads(),
+           "optimize": args.optimize, "weights": "int8" if policy.sampler.quantized else "float32",
+           "threads": torch.get_num_threads(),
            "cpu_kernels": torch.backends.cpu.get_cpu_capability(), "kernel_caps": isa_caps()}
     results = []
     for noise in args.noise:
@@ -740,7 +745,8 @@ def _eval(args, out: Path):
         results.append(r)
     shown = " ".join(f"{k}={v}" for k, v in degrade.items()) or "none"
     caps = "".join(f", {k}={v}" for k, v in ran["kernel_caps"].items())
-    print(f"policy on {ran['device']}, {ran['compute_dtype']} {'compiled' if args.optimize else 'eager'}, "
+    weights = ", int8 layers" if ran["weights"] == "int8" else ""
+    print(f"policy on {ran['device']}, {ran['compute_dtype']}{weights} {'compiled' if args.optimize else 'eager'}, "
           f"{ran['threads']} thread(s), {ran['cpu_kernels']} CPU kernels{caps}")
     print("| env | obs | noise | degradation | episodes | success | return | length |\n|---|---|---|---|---|---|---|---|")
     for r in results:
@@ -830,7 +836,10 @@ def cmd_export(args):
     if not Path(args.checkpoint).exists():
         raise CLIError(f"--checkpoint {args.checkpoint} does not exist")
     policy = CausalDiffusionPolicy.load(args.checkpoint, map_location=args.device or "cpu")
-    folder = export_policy(policy, args.out, batch=args.batch, aot=args.aot)
+    try:
+        folder = export_policy(policy, args.out, batch=args.batch, aot=args.aot, weights=args.weights)
+    except ValueError as error:  # int8 where this torch or device has no int8 matmul
+        raise CLIError(f"--weights {args.weights}: {error}") from None
     print(f"wrote {folder}: load it with `from cdp_runtime import ExportedPolicy` (sys.path += [{str(folder)!r}])")
     return folder
 
@@ -916,9 +925,10 @@ def _parser():
                    help="Gaussian observation noise levels, one evaluation each (default 0)")
     e.add_argument("--json", help="the results file (default: CHECKPOINT.eval.json beside the checkpoint)")
     e.add_argument("--device", help="where the policy runs (cpu, cuda, cuda:1); the envs stay on the CPU")
-    e.add_argument("--optimize", choices=("float32", "bfloat16", "auto"),
+    e.add_argument("--optimize", choices=("float32", "bfloat16", "auto", "int8"),
                    help="compile the denoising step first (optimize_for_inference): a minute or two at the start, "
-                        "faster steps after; auto keeps bfloat16 only where it is native and 10 %% faster")
+                        "faster steps after; auto keeps bfloat16 only where it is native and 10 %% faster; int8: "
+                        "the transformer on int8 weights and activations (CPU)")
     e.add_argument("--degrade", nargs="+", action="append", metavar="NAME=VALUE",
                    help="temporal degradations at evaluation: frozen=P[,K] dropped=P latency=D blackout=K[,zeros|last]")
     e.add_argument("--video", type=int, default=0, metavar="N",
@@ -958,6 +968,8 @@ def _parser():
     x.add_argument("--out", required=True, type=Path, help="the export folder (refused if a folder of yours)")
     x.add_argument("--batch", type=int, default=1, help="envs stepped at once")
     x.add_argument("--aot", action="store_true", help="also compile with AOTInductor (minutes)")
+    x.add_argument("--weights", default="float32", choices=("float32", "int8"),
+                   help="int8: the AR step's transformer on int8 weights and activations (CPU; see README)")
     x.add_argument("--device", help="the device the programs run on (default cpu)")
 
     d = sub.add_parser("export-data", help="a dataset as a Diffusion Policy / DP3 zarr replay buffer")

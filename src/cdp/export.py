@@ -102,7 +102,19 @@ def _eager(sampler):
         sampler._compiled = compiled
 
 
-def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: bool | None = None) -> Path:
+def _int8_copy(policy):
+    """A copy of ``policy`` whose transformer's linear layers are int8 (:mod:`cdp.inference.quant`)."""
+    import copy
+
+    from .inference.quant import quantize_int8
+
+    out = copy.deepcopy(policy)
+    out.sampler.transformer = quantize_int8(out.sampler.transformer)
+    return out
+
+
+def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: bool | None = None,
+                  weights: str = "float32") -> Path:
     """Write ``policy``'s encoder and AR step to ``folder`` (see the module's docstring); returns the folder.
 
     Args:
@@ -114,9 +126,19 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
             loaded in preference by the runtime): C++ kernels, no Python
             between them; minutes of compiling.
         use_cache: as :class:`~cdp.CDPActor`'s (default: cache when it is exact).
+        weights: ``"float32"``, or ``"int8"``: the AR step's transformer with int8 linear layers
+            (int8 weights per output channel, activations quantised per row at each call, as
+            ``optimize_for_inference(weights="int8")`` runs it; a quarter of those weights' bytes;
+            CPU only). The encoder stays float32.
     """
     from .actor import CDPActor
 
+    if weights not in ("float32", "int8"):
+        raise ValueError(f"export: weights must be 'float32' or 'int8', got {weights!r}")
+    if weights == "int8":
+        from .inference.quant import check_int8
+
+        check_int8(policy.device)
     folder = Path(folder)
     if folder.is_symlink():  # replacing it would put a folder where the user's link was
         raise FolderError(f"export: {folder} is a symbolic link; give the folder it points to, or a new one")
@@ -133,7 +155,8 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
         obs = [torch.randn(batch, cfg.obs_frames, *policy.obs_shapes[k], generator=g).to(dev) for k in policy.obs_keys]
         state = {k: torch.zeros(batch, *spec.shape, dtype=spec.dtype, device=dev) for k, spec in specs.items()}
         started = time.perf_counter()
-        with torch.no_grad(), _eager(policy.sampler):
+        stepping = _int8_copy(policy) if weights == "int8" else policy
+        with torch.no_grad(), _eager(policy.sampler), _eager(stepping.sampler):
             encode = torch.export.export(_Encode(policy), tuple(obs))
             tokens = encode.module()(*obs)
             inputs = [tokens, state["action_history"], state["history_mask"], state["chunk_obs"],
@@ -141,7 +164,7 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
                       torch.zeros(batch, cfg.horizon, policy.action_dim, device=dev)]
             if actor.use_cache:
                 inputs.append(state["kv_cache"])
-            ar_step = torch.export.export(_ARStep(policy, actor.use_cache), tuple(inputs))
+            ar_step = torch.export.export(_ARStep(stepping, actor.use_cache), tuple(inputs))
         log.info("export: traced the encoder and the AR step in %.1f s", time.perf_counter() - started)
         meta = {
             "format": runtime.FORMAT,
@@ -156,6 +179,7 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
             "horizon": cfg.horizon,
             "use_cache": actor.use_cache,
             "state_dtype": "float32",
+            "weights": weights,
             "state_shapes": {k: list(spec.shape) for k, spec in specs.items() if k != "step"},
             "device": str(dev),
             "torch": torch.__version__,
@@ -164,8 +188,8 @@ def export_policy(policy, folder, batch: int = 1, aot: bool = False, use_cache: 
         parent.mkdir(parents=True, exist_ok=True)
         # A full disk makes torch's archive writer abort the process: checked first. Each program holds its
         # modules' weights, AOTInductor packages again as much.
-        weights = sum(t.numel() * t.element_size() for t in [*policy.parameters(), *policy.buffers()])
-        need, free = (2 + 2 * aot) * weights + (8 << 20), shutil.disk_usage(parent).free
+        size = sum(t.numel() * t.element_size() for t in [*policy.parameters(), *policy.buffers()])
+        need, free = (2 + 2 * aot) * size + (8 << 20), shutil.disk_usage(parent).free
         if free < need:
             raise FolderError(f"export: {parent} has {free / 1e6:.0f} MB free; the export needs about "
                               f"{need / 1e6:.0f} MB")

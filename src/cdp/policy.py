@@ -167,7 +167,8 @@ class CausalDiffusionPolicy(TensorDictSequential):
         return self.module[1]
 
     def optimize_for_inference(self, dtype: torch.dtype | str | None = None, batch_sizes=(),
-                               threads: int | str | None = "auto") -> "CausalDiffusionPolicy":
+                               threads: int | str | None = "auto",
+                               weights: str | None = None) -> "CausalDiffusionPolicy":
         """Compile the denoising step with the weights frozen in (see :meth:`DiffusionSampler.optimize_for_inference`).
 
         For deployment and evaluation, after training: 2.5-3x faster AR
@@ -191,10 +192,17 @@ class CausalDiffusionPolicy(TensorDictSequential):
         finds faster. ``dtype="auto"`` compiles float32 and, where the CPU or
         GPU has native bfloat16, bfloat16 too, and keeps bfloat16 only if
         its AR step is at least 10 % faster (read the choice back as
-        ``policy.sampler.compute_dtype``).
+        ``policy.sampler.compute_dtype``). ``weights="int8"`` runs the
+        transformer's linear layers on int8 weights (per output channel)
+        and int8 activations (per row, at each call), on a CPU: 0.48x
+        float32's AR step at batch 1 on an AVX-512 VNNI EPYC, actions within
+        a few 1e-2 (normalised) of float32's (``benchmarks/results/int8.md``);
+        the policy and its state dict stay float32. ``weights="auto"``
+        compiles both and keeps int8 only where it is >= 10 % faster here.
         """
         self.eval()
-        self.sampler.optimize_for_inference(dtype, batch_sizes=batch_sizes, n_tokens=self.n_tokens, threads=threads)
+        self.sampler.optimize_for_inference(dtype, batch_sizes=batch_sizes, n_tokens=self.n_tokens, threads=threads,
+                                            weights=weights)
         return self
 
     @property

@@ -17,7 +17,7 @@ import warnings
 
 import torch
 
-from . import cpu, harness
+from . import cpu, harness, quant
 from .kernels import AUTOTUNE, cpp_gemm_template, warn_stale_patches
 from .threads import choose_threads
 
@@ -37,8 +37,22 @@ def _identity_guards(entries):
     return [e.guard_type == "ID_MATCH" or not e.orig_guard.source.is_unspecialized_nn_module() for e in entries]
 
 
+class Int8Step:
+    """What the int8 step is a method of: the sampler's transformer with int8 linear layers, and its schedule.
+
+    Not a module, so that the sampler holding it keeps its state dict (float32) as it was.
+    """
+
+    def __init__(self, sampler):
+        self.transformer = quant.quantize_int8(sampler.transformer)
+        self.schedule = sampler.schedule
+
+
+WEIGHTS = (None, "float32", "int8", "auto")
+
+
 def optimize(sampler, dtype: torch.dtype | str | None = None, batch_sizes=(), n_tokens: int = 2,
-             threads: int | str | None = "auto"):
+             threads: int | str | None = "auto", weights: str | None = None):
     """Compile the denoising step for sampling, with the weights frozen in (Inductor ``freezing``).
 
     Freezing turns the weights into constants, so Inductor prepacks them
@@ -140,12 +154,22 @@ def optimize(sampler, dtype: torch.dtype | str | None = None, batch_sizes=(), n_
                          f"got {dtype!r}")
     if not (threads in (None, "auto") or (isinstance(threads, int) and not isinstance(threads, bool) and threads >= 1)):
         raise ValueError(f"optimize_for_inference: threads must be 'auto', None or a count >= 1, got {threads!r}")
+    if weights not in WEIGHTS:
+        raise ValueError(f"optimize_for_inference: weights must be 'float32', 'int8' or 'auto', got {weights!r}")
+    weights = None if weights == "float32" else weights
+    if weights is not None and dtype not in (None, torch.float32):
+        raise ValueError(f"optimize_for_inference: weights={weights!r} computes its products in int8 and the rest "
+                         f"in float32; it does not combine with dtype={dtype!r}")
+    if weights is not None:
+        quant.check_int8(sampler.schedule.alphas_cumprod.device)
+    if weights == "auto":
+        return optimize_int8_either(sampler, batch_sizes, n_tokens, threads)
     if dtype == "auto":
         return optimize_either(sampler, batch_sizes, n_tokens, threads)
     sampler.eval()
     batch_sizes = tuple(batch_sizes)
     if sampler._compiled is not None:
-        kept = _extend(sampler, dtype, batch_sizes, n_tokens, threads)
+        kept = _extend(sampler, dtype, batch_sizes, n_tokens, threads, weights)
         if kept is not None:
             return kept
         # Settings or weights changed: the earlier call's batch sizes compile again, with the new ones.
@@ -162,7 +186,8 @@ def optimize(sampler, dtype: torch.dtype | str | None = None, batch_sizes=(), n_
     method = type(sampler)._denoise
     own = types.FunctionType(method.__code__.replace(), method.__globals__, method.__name__)
     guards = {} if "identity guards" in stale else {"guard_filter_fn": _identity_guards}
-    compiled = torch.compile(types.MethodType(own, sampler), dynamic=False, options=guards)
+    int8 = Int8Step(sampler) if weights == "int8" else None  # the step reads its transformer and schedule only
+    compiled = torch.compile(types.MethodType(own, int8 or sampler), dynamic=False, options=guards)
     device = sampler.schedule.alphas_cumprod.device.type  # a buffer: it moves with the module
     autocast = dtype in (torch.bfloat16, torch.float16)
     # Without native bfloat16 the step is slower than float32's whatever the kernel: autotuning there (every
@@ -211,6 +236,7 @@ def optimize(sampler, dtype: torch.dtype | str | None = None, batch_sizes=(), n_
     sampler._inductor = inductor  # read at the first call of each shape, when Inductor compiles
     sampler._compiled = (compiled, settings)  # not a submodule: the state dict stays as it was
     sampler._autocast_dtype = dtype if autocast else None
+    sampler._int8 = int8
     sampler._graphs = {}  # shape of a sample call -> the graphs it needs (Dynamo keeps them per code object)
     sampler._threads = torch.get_num_threads()  # Dynamo guards on it: the graphs below are valid at this count
     sampler._frozen = _fingerprint(sampler)  # the weights the graphs hold (a later call compares)
@@ -219,7 +245,7 @@ def optimize(sampler, dtype: torch.dtype | str | None = None, batch_sizes=(), n_
     return sampler
 
 
-OPTIMISED = ("_compiled", "_inductor", "_autocast_dtype", "_graphs", "_threads", "_frozen")  # set by optimize()
+OPTIMISED = ("_compiled", "_inductor", "_autocast_dtype", "_int8", "_graphs", "_threads", "_frozen")  # by optimize()
 
 
 def _fingerprint(sampler):
@@ -228,7 +254,7 @@ def _fingerprint(sampler):
     return tuple((id(t), t.data_ptr(), t._version) for t in sampler.state_dict(keep_vars=True).values())
 
 
-def _extend(sampler, dtype, batch_sizes, n_tokens: int, threads):
+def _extend(sampler, dtype, batch_sizes, n_tokens: int, threads, weights):
     """A second call on an optimised sampler with its dtype, threads and weights: keep its graphs, add shapes.
 
     Recompiling would throw away every graph the first call made (a new compiled function has an empty
@@ -241,6 +267,7 @@ def _extend(sampler, dtype, batch_sizes, n_tokens: int, threads):
     elif threads is None:
         threads = torch.get_num_threads()
     if ((dtype if autocast else None) != sampler._autocast_dtype or int(threads) != sampler._threads
+            or (weights == "int8") != (sampler._int8 is not None)
             or getattr(sampler, "_frozen", None) != _fingerprint(sampler)):
         return None
     torch.set_num_threads(sampler._threads)
@@ -268,25 +295,50 @@ def optimize_either(sampler, batch_sizes, n_tokens: int, threads):
         optimised[dtype] = {name: getattr(sampler, name) for name in OPTIMISED}
         runs[dtype] = harness.steady_ar_step(sampler, batch, use_cache=sampler.transformer.cache_exact,
                                              n_tokens=n_tokens)
-    times = {dtype: [] for dtype in optimised}
-    sync = torch.cuda.synchronize if device == "cuda" else lambda: None
-    for _ in range(5):  # interleaved, so that a drifting machine slows both alike
-        for dtype, state in optimised.items():
-            for name, value in state.items():
-                setattr(sampler, name, value)
-            runs[dtype]()  # a warm-up after the other dtype's step (caches)
-            sync()
-            start = time.perf_counter()
-            runs[dtype]()
-            sync()  # a GPU's step has only been launched when the call returns
-            times[dtype].append(time.perf_counter() - start)
-    ms = {dtype: sorted(t)[len(t) // 2] * 1e3 for dtype, t in times.items()}
+    ms = _interleaved(sampler, optimised, runs)
     chosen = torch.bfloat16 if ms[torch.bfloat16] <= ms[None] / 1.1 else None
     for name, value in optimised[chosen].items():
         setattr(sampler, name, value)
     log.info("optimize_for_inference(dtype='auto'): %s chosen; AR step at batch %d: float32 %.1f ms, "
              "bfloat16 %.1f ms", "bfloat16" if chosen else "float32", batch, ms[None], ms[torch.bfloat16])
     return sampler
+
+
+def optimize_int8_either(sampler, batch_sizes, n_tokens: int, threads):
+    """``optimize_for_inference(weights="auto")``: int8 layers only where their AR step is >= 10 % faster here."""
+    batch = batch_sizes[0] if batch_sizes else 1
+    optimised, runs = {}, {}
+    for weights in (None, "int8"):
+        optimize(sampler, None, batch_sizes or (batch,), n_tokens, threads, weights)
+        threads = None if threads == "auto" else threads  # chosen by the first call, kept by the second
+        optimised[weights] = {name: getattr(sampler, name) for name in OPTIMISED}
+        runs[weights] = harness.steady_ar_step(sampler, batch, use_cache=sampler.transformer.cache_exact,
+                                               n_tokens=n_tokens)
+    ms = _interleaved(sampler, optimised, runs)
+    chosen = "int8" if ms["int8"] <= ms[None] / 1.1 else None
+    for name, value in optimised[chosen].items():
+        setattr(sampler, name, value)
+    log.info("optimize_for_inference(weights='auto'): %s chosen; AR step at batch %d: float32 %.1f ms, "
+             "int8 %.1f ms", chosen or "float32", batch, ms[None], ms["int8"])
+    return sampler
+
+
+def _interleaved(sampler, optimised: dict, runs: dict) -> dict:
+    """Median ms of each optimised state's AR step, timed in interleaved rounds (a drifting machine slows all)."""
+    device = sampler.schedule.alphas_cumprod.device.type
+    times = {key: [] for key in optimised}
+    sync = torch.cuda.synchronize if device == "cuda" else lambda: None
+    for _ in range(5):
+        for key, state in optimised.items():
+            for name, value in state.items():
+                setattr(sampler, name, value)
+            runs[key]()  # a warm-up after the other's step (caches)
+            sync()
+            start = time.perf_counter()
+            runs[key]()
+            sync()  # a GPU's step has only been launched when the call returns
+            times[key].append(time.perf_counter() - start)
+    return {key: sorted(t)[len(t) // 2] * 1e3 for key, t in times.items()}
 
 
 def note_shape(sampler, key, graphs: int):

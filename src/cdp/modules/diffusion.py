@@ -165,6 +165,7 @@ class DiffusionSampler(TensorDictModuleBase):
                                       config.prediction_type, config.clip_sample)
         self._compiled = None
         self._autocast_dtype = None
+        self._int8 = None  # optimize_for_inference(weights="int8"): the int8 copy the compiled step runs
 
     @property
     def compute_dtype(self) -> torch.dtype:
@@ -173,20 +174,28 @@ class DiffusionSampler(TensorDictModuleBase):
             return self._autocast_dtype
         return self.transformer.action_in.weight.dtype
 
+    @property
+    def quantized(self) -> bool:
+        """Whether sampling runs the int8 layers of ``optimize_for_inference(weights="int8")``."""
+        return self._compiled is not None and self._int8 is not None
+
 
     def optimize_for_inference(self, dtype: torch.dtype | str | None = None, batch_sizes=(), n_tokens: int = 2,
-                               threads: int | str | None = "auto") -> "DiffusionSampler":
+                               threads: int | str | None = "auto", weights: str | None = None) -> "DiffusionSampler":
         """Compile the denoising step for sampling, with the weights frozen in; returns ``self``.
 
         ``dtype``: None (float32), ``torch.bfloat16`` / ``torch.float16`` (the compiled step
         computes in it, the module stays as it is) or ``"auto"`` (bfloat16 only where it is
         native and measured >= 10 % faster here). ``batch_sizes``: compiled at this call.
         ``n_tokens``: observation tokens of those inputs. ``threads``: ``"auto"`` (measured,
-        quiet and with a core busy), None (torch's as it is) or a count. Only :meth:`sample`
+        quiet and with a core busy), None (torch's as it is) or a count. ``weights``: ``"float32"``
+        (None), ``"int8"`` (the transformer's linear layers on int8 weights and activations,
+        :mod:`cdp.inference.quant`; a CPU only) or ``"auto"`` (int8 only where measured >= 10 %
+        faster here). Only :meth:`sample`
         uses the compiled step; ``train()`` drops it. How, and what each choice measured:
         :func:`cdp.inference.compile.optimize`.
         """
-        return _compile.optimize(self, dtype, batch_sizes, n_tokens, threads)
+        return _compile.optimize(self, dtype, batch_sizes, n_tokens, threads, weights)
 
     def train(self, mode: bool = True):
         if mode:
@@ -254,7 +263,7 @@ class DiffusionSampler(TensorDictModuleBase):
         if self._compiled is not None:  # a cached step with new history slots runs two graphs: the first, the rest
             started = _compile.note_shape(self, (B, L, None if past_kv is None else past_kv.shape[-2],
                                         torch.get_num_threads()), 1 if past_kv is None or n_new == 0 else 2)
-        net = self.transformer
+        net = self.transformer if not self.quantized else self._int8.transformer  # the net the step runs
         timesteps = self.schedule.timesteps
         a_t = self.schedule.alphas_cumprod[timesteps]
         a_prev = self.schedule.alphas_prev
