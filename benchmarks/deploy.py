@@ -1,6 +1,7 @@
 """The exported policy at a fixed control rate on a simulated robot: latency p50 / p99, quiet and under load.
 
     python benchmarks/deploy.py [--quick] [--hz 10] [--steps 160] [--aot] [--checkpoint PATH]
+                                [--weights float32 int8]
 
 Exports a policy (the official size, state observations, untrained weights unless ``--checkpoint``: latency
 does not depend on training) with ``cdp.export_policy``, then runs ``cdp_runtime.ExportedPolicy`` in a fresh
@@ -10,7 +11,8 @@ Every act call is timed; AR steps (every n_valid-th call) and queue pops are rep
 whose call overran the period. Each condition runs with 1 and 2 torch threads, on a quiet machine and with
 another process busy on one core (the case a robot computer is in: drivers and middleware never idle).
 Beside it, the in-process step: CDPActor's AR step eager, and after ``optimize_for_inference`` (torch threads chosen
-by measurement at the call), quiet and with the busy core.
+by measurement at the call), quiet and with the busy core. ``--weights float32 int8`` exports (and
+optimises) each: int8 is ``weights="int8"`` (the AR step's transformer on int8 weights and activations).
 Writes results/deploy.md and deploy.png (``_quick`` with ``--quick``). Output folders go to
 ``benchmarks/outputs/deploy`` (ignored).
 """
@@ -127,6 +129,8 @@ def main():
     p.add_argument("--aot", action="store_true", help="export AOTInductor packages too, and run them")
     p.add_argument("--checkpoint", type=Path)
     p.add_argument("--no-load", action="store_true", help="skip the conditions with a busy core")
+    p.add_argument("--weights", nargs="+", default=["float32"], choices=("float32", "int8"),
+                   help="export and optimise with these weights (int8: W8A8 layers), each its own rows")
     args = p.parse_args()
     from torchrl.data import Bounded, Composite, Unbounded
 
@@ -143,29 +147,33 @@ def main():
                                                   Bounded(-1, 1, shape=(4,)), cfg).eval()
     steps = 3 * policy.config.n_valid if args.quick else args.steps
     OUT.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
-    folder = export_policy(policy, OUT / ("exported_quick" if args.quick else "exported"), aot=args.aot)
-    export_s = time.perf_counter() - started
-    rows = []
-    for aot in ((False, True) if args.aot else (False,)):
-        for load in ((False,) if args.no_load or args.quick else (False, True)):
-            for threads in ((1,) if args.quick else (1, 2)):
-                r = run_robot(folder, args.hz, steps, threads, aot, load)
-                rows.append((f"exported, {'AOTInductor' if aot else 'program'}", threads,
-                             "busy core" if load else "quiet", r))
-                print(rows[-1][:3], {k: v for k, v in r.items() if k != "ar_times"}, flush=True)
+    rows, export_s, folders = [], {}, {}
+    for weights in args.weights:
+        started = time.perf_counter()
+        tag = "" if weights == "float32" else f"_{weights}"
+        folders[weights] = folder = export_policy(policy, OUT / (("exported_quick" if args.quick else "exported") + tag),
+                                                  aot=args.aot, weights=weights)
+        export_s[weights] = time.perf_counter() - started
+        for aot in ((False, True) if args.aot else (False,)):
+            for load in ((False,) if args.no_load or args.quick else (False, True)):
+                for threads in ((1,) if args.quick else (1, 2)):
+                    r = run_robot(folder, args.hz, steps, threads, aot, load)
+                    rows.append((f"exported{'' if weights == 'float32' else ' ' + weights}, "
+                                 f"{'AOTInductor' if aot else 'program'}", threads, "busy core" if load else "quiet", r))
+                    print(rows[-1][:3], {k: v for k, v in r.items() if k != "ar_times"}, flush=True)
     local = []
     threads_before = torch.get_num_threads()
     ar_steps = max(8, steps // policy.config.n_valid)
     torch.set_num_threads(2 if not args.quick else 1)
     local.append(("in process, eager", torch.get_num_threads(), "quiet", in_process(policy, ar_steps)))
     print(local[-1], flush=True)
-    if not args.quick:
+    for weights in args.weights if not args.quick else ():
         # What a user gets: the thread count chosen by measurement at the call (threads="auto").
-        policy.optimize_for_inference(batch_sizes=(1,))
+        policy.optimize_for_inference(batch_sizes=(1,), weights=weights)
         for load in ((False,) if args.no_load else (False, True)):
-            local.append(("in process, optimize_for_inference (threads chosen)", torch.get_num_threads(),
-                          "busy core" if load else "quiet", in_process(policy, ar_steps, load)))
+            local.append((f"in process, optimize_for_inference{'' if weights == 'float32' else ' ' + weights} "
+                          "(threads chosen)", torch.get_num_threads(), "busy core" if load else "quiet",
+                          in_process(policy, ar_steps, load)))
             print(local[-1], flush=True)
     torch.set_num_threads(threads_before)
     cfg = policy.config
@@ -173,7 +181,8 @@ def main():
              f"- policy: {'checkpoint ' + str(args.checkpoint) if args.checkpoint else 'untrained'}, width "
              f"{cfg.d_model}, {cfg.n_layers} layers, history {cfg.history}, chunk {cfg.chunk}, {cfg.n_valid} actions "
              f"an AR step, {cfg.num_inference_steps} DDIM steps, batch 1, state observations (39-d, 2 frames)",
-             f"- export: {export_s:.0f} s (`export_policy`{', aot=True' if args.aot else ''}); the robot loop runs in a "
+             f"- export: {', '.join(f'{w} {t:.0f} s' for w, t in export_s.items())} (`export_policy`"
+             f"{', aot=True' if args.aot else ''}); the robot loop runs in a "
              f"fresh process without cdp at {args.hz:g} Hz for {steps} ticks; 'busy core': another process spins "
              "on one core meanwhile",
              f"- CPU: {cpu_name()} ({cpu_isa()}); times in ms\n",
@@ -193,10 +202,11 @@ def main():
             for t, r in loaded:
                 lines.append(f"- {step_name} under load, {t} thread(s): p99 {r['ar_p99']:.1f} ms = "
                              f"{r['ar_p99'] / best:.2f}x its best quiet p50 ({best:.1f} ms); goal <= 1.5x")
-    diff = json.loads((folder / "export.json").read_text()).get("aot_max_abs_diff")
-    if diff is not None:
-        lines.append(f"- AOTInductor packages against the programs at export: actions differ by up to {diff:.1e} "
-                     "(the programs equal the policy to 1e-5; see docs/design.md, 'Export')")
+    for weights, folder in folders.items():
+        diff = json.loads((folder / "export.json").read_text()).get("aot_max_abs_diff")
+        if diff is not None:
+            lines.append(f"- {weights}: AOTInductor packages against the programs at export: actions differ by up to "
+                         f"{diff:.1e} (the programs equal the policy to 1e-5; see docs/design.md, 'Export')")
     import matplotlib
 
     matplotlib.use("Agg")

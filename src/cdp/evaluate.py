@@ -171,6 +171,9 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
         "mean_length": sum(e["length"] for e in eps) / len(eps),
         # The best step of each episode (Push-T: coverage / 0.95, capped at 1; MetaWorld: success flags).
         "mean_max_reward": sum(e["max_reward"] for e in eps) / len(eps),
+        # Each episode's outcome, env by env in the order they ended: two evaluations with one seed pair up
+        # episode by episode (a paired comparison of two policies on the same initial states).
+        "successes": [bool(e["success"]) for e in eps],
         "env": env_name, "obs": obs, "noise": noise, "seed": seed, "degrade": dict(degrade or {}),
     }
     if return_frames and frames:

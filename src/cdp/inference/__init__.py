@@ -8,6 +8,8 @@
 - :mod:`cdp.inference.threads`: :func:`choose_threads`, quiet and with a core busy.
 - :mod:`cdp.inference.compile`: compiling the denoising step, its guards and its
   recompile bookkeeping; ``DiffusionSampler.optimize_for_inference`` hands off here.
+- :mod:`cdp.inference.quant`: :class:`Int8Linear` (int8 weights and activations,
+  int32 products) and :func:`quantize_int8`, what ``weights="int8"`` runs.
 - :mod:`cdp.inference.harness`: :func:`steady_ar_step` and :func:`busy_core`, what
   cdp's own benchmarks time with, for a harness of yours.
 
@@ -16,7 +18,9 @@ Nothing in this package imports the model: it is handed a sampler.
 from .cpu import isa_caps, usable_cores
 from .harness import busy_core, steady_ar_step
 from .kernels import AUTOTUNE, PATCHES, cpp_gemm_template, stale_patches
+from .quant import Int8Linear, quantize_int8
 from .threads import choose_threads
 
-__all__ = ["AUTOTUNE", "PATCHES", "busy_core", "choose_threads", "cpp_gemm_template", "isa_caps", "stale_patches",
-           "steady_ar_step", "usable_cores"]
+__all__ = ["AUTOTUNE", "Int8Linear", "PATCHES", "busy_core", "choose_threads", "cpp_gemm_template", "isa_caps",
+           "quantize_int8",
+           "stale_patches", "steady_ar_step", "usable_cores"]

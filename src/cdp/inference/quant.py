@@ -119,6 +119,10 @@ def quantize_int8(module: nn.Module) -> nn.Module:
     out = copy.deepcopy(module).eval()
     swaps = [(parent, name, child) for parent in out.modules() for name, child in parent.named_children()
              if isinstance(child, nn.Linear) and min(child.in_features, child.out_features) >= MIN_WIDTH]
+    if not swaps:  # int8 would change nothing: say so rather than run float32 under the name
+        widths = sorted({(m.in_features, m.out_features) for m in out.modules() if isinstance(m, nn.Linear)})
+        raise ValueError(f"weights='int8': no linear layer is {MIN_WIDTH} wide or more both ways (widths {widths}); "
+                         "at this size there are no weight bytes to save: use float32")
     for parent, name, child in swaps:
         setattr(parent, name, Int8Linear.from_linear(child))
     return out
