@@ -13,7 +13,7 @@ another process busy on one core (the case a robot computer is in: drivers and m
 Beside it, the in-process step: CDPActor's AR step eager, and after ``optimize_for_inference`` (torch threads chosen
 by measurement at the call), quiet and with the busy core. ``--weights float32 int8`` exports (and
 optimises) each: int8 is ``weights="int8"`` (the AR step's transformer on int8 weights and activations).
-Writes results/deploy.md and deploy.png (``_quick`` with ``--quick``). Output folders go to
+Writes results/deploy.md and deploy.png (``_quick`` with ``--quick``; ``--name`` to change). Output folders go to
 ``benchmarks/outputs/deploy`` (ignored).
 """
 from __future__ import annotations
@@ -129,6 +129,7 @@ def main():
     p.add_argument("--aot", action="store_true", help="export AOTInductor packages too, and run them")
     p.add_argument("--checkpoint", type=Path)
     p.add_argument("--no-load", action="store_true", help="skip the conditions with a busy core")
+    p.add_argument("--name", help="the results' name (default: deploy, or deploy_quick with --quick)")
     p.add_argument("--weights", nargs="+", default=["float32"], choices=("float32", "int8"),
                    help="export and optimise with these weights (int8: W8A8 layers), each its own rows")
     args = p.parse_args()
@@ -218,7 +219,7 @@ def main():
     ax.set_ylabel("AR step, ms (whiskers p1-p99)")
     ax.set_title(f"exported step at {args.hz:g} Hz ({cpu_isa()})", fontsize=9)
     fig.tight_layout()
-    name = "deploy_quick" if args.quick else "deploy"
+    name = args.name or ("deploy_quick" if args.quick else "deploy")
     fig.savefig(Path(__file__).resolve().parent / "results" / f"{name}.png", dpi=120)
     lines.append(f"\n![{name}]({name}.png)\n")
     write(name, "\n".join(lines) + "\n")

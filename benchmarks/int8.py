@@ -206,11 +206,11 @@ def speed(args):
                      f"{statistics.median(m[1] for m in mine):.0f} GOP/s, read bandwidth "
                      f"{statistics.median(m[2] for m in mine):.1f} GB/s")
     lines.append("\nChecks: " + "; ".join(checks))
-    lines.append(plot_speed(rows))
+    lines.append(plot_speed(rows, args.name))
     write(args.name, "\n".join(lines) + "\n")
 
 
-def plot_speed(rows) -> str:
+def plot_speed(rows, name: str = "int8") -> str:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -218,24 +218,24 @@ def plot_speed(rows) -> str:
 
     settings = sorted({(r["threads"], r["L"], r["batch"]) for r in rows})
     names = list(dict.fromkeys(r["step"] for r in rows))
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = plt.subplots(figsize=(12, 4))
     width = 0.8 / len(names)
-    for j, name in enumerate(names):
+    for j, step in enumerate(names):
         xs, ys = [], []
         for i, s in enumerate(settings):
-            r = next((r for r in rows if (r["threads"], r["L"], r["batch"]) == s and r["step"] == name), None)
+            r = next((r for r in rows if (r["threads"], r["L"], r["batch"]) == s and r["step"] == step), None)
             if r:
                 xs.append(i + j * width)
                 ys.append(r["ms"][0])
-        ax.bar(xs, ys, width, label=name)
+        ax.bar(xs, ys, width, label=step)
     ax.set_xticks([i + 0.4 - width / 2 for i in range(len(settings))])
-    ax.set_xticklabels([f"{t} thr, L {L}, B {b}" for t, L, b in settings])
+    ax.set_xticklabels([f"{t} thr\nL {L}\nbatch {b}" for t, L, b in settings], fontsize=8)
     ax.set_ylabel("ms per AR step")
     ax.set_yscale("log")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
     ax.set_title("Cached AR step, official size: float32, int8 (W8A8), official")
     fig.tight_layout()
-    return save_fig(fig, "int8")
+    return save_fig(fig, name)
 
 
 def replay_errors(policy, env_name: str, obs: str, seed: int, ar_steps: int = 100):
@@ -355,7 +355,7 @@ def main():
     a.add_argument("--episodes", type=int, default=50)
     a.add_argument("--max-steps", type=int, default=100)
     a.add_argument("--seed", type=int, default=0)
-    a.add_argument("--name", default="quickstart")
+    a.add_argument("--name", default="reach")
     args = p.parse_args()
     speed(args) if args.command == "speed" else accuracy(args)
 

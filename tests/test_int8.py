@@ -19,6 +19,12 @@ from test_export import OBS, RUN_WITHOUT_CDP, actor_actions, make_policy
 # 2 layers and 4 denoising steps, on random weights of a trained scale, measured 0.14 max and 0.043 RMS.
 # On trained checkpoints it is smaller: benchmarks/results/int8_accuracy_*.md.
 TOLERANCE, RMS_TOLERANCE = 0.2, 0.06
+_INT_MM = torch._int_mm
+
+
+def saturating(a, b):
+    """What an x86 CPU without VNNI computes: int8 pairs summed in saturating int16 (here, the sum clamped)."""
+    return _INT_MM(a, b).clamp(-2 ** 15, 2 ** 15 - 1)
 
 
 def test_the_int8_layer_is_its_unfused_reference_exactly_and_near_the_float32_layer():
@@ -68,7 +74,8 @@ def test_the_compiled_int8_step_equals_its_eager_reference_and_stays_near_float3
     torch.testing.assert_close(actor_actions(policy, obs, resets=[0]), float32, atol=1e-5, rtol=0)
 
 
-def test_an_int8_export_acts_in_a_fresh_process_without_cdp(tmp_path):
+def test_an_int8_export_acts_in_a_fresh_process_without_cdp_and_is_refused_where_int8_saturates(tmp_path,
+                                                                                              monkeypatch):
     policy = make_policy(d_model=64, n_heads=4)
     policy.save(tmp_path / "policy.pt")
     assert main(["export", "--checkpoint", str(tmp_path / "policy.pt"), "--out", str(tmp_path / "exported"),
@@ -90,9 +97,19 @@ def test_an_int8_export_acts_in_a_fresh_process_without_cdp(tmp_path):
     loaded = CausalDiffusionPolicy.load(tmp_path / "policy.pt").eval()
     torch.testing.assert_close(got, actor_actions(_int8_copy(loaded).eval(), obs, [0]), atol=1e-5, rtol=0)
     assert (got - actor_actions(loaded, obs, [0])).abs().max() > 0  # int8, not float32 under another name
+    # On a robot computer whose int8 matmul saturates, the runtime refuses the package instead of acting wrongly.
+    sys.path.insert(0, str(tmp_path / "exported"))
+    try:
+        from cdp.runtime import ExportedPolicy
+
+        monkeypatch.setattr(torch, "_int_mm", saturating)
+        with pytest.raises(RuntimeError, match="runs int8 layers, and this CPU's int8 matmul is not exact"):
+            ExportedPolicy(tmp_path / "exported")
+    finally:
+        sys.path.remove(str(tmp_path / "exported"))
 
 
-def test_int8_is_refused_in_one_line_where_the_backend_is_missing(monkeypatch, tmp_path, capsys):
+def test_int8_is_refused_in_one_line_where_the_backend_is_missing_or_inexact(monkeypatch, tmp_path, capsys, caplog):
     policy = make_policy(d_model=64, n_heads=4)
     with pytest.raises(ValueError, match="int8 layers are for CPU deployment, and this policy is on meta"):
         check_int8("meta")
@@ -106,7 +123,7 @@ def test_int8_is_refused_in_one_line_where_the_backend_is_missing(monkeypatch, t
 
     monkeypatch.setattr(torch, "_int_mm", missing)
     with pytest.raises(ValueError, match=r"has no int8 matmul on the CPU \(torch._int_mm: _int_mm: no kernel for "
-                                         r"the CPU backend\)$"):
+                                         r"the CPU backend\); use float32"):
         policy.optimize_for_inference(weights="int8")
     assert policy.sampler._compiled is None  # refused before anything was compiled
     policy.save(tmp_path / "policy.pt")
@@ -115,6 +132,15 @@ def test_int8_is_refused_in_one_line_where_the_backend_is_missing(monkeypatch, t
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "--weights int8" in err and "no int8 matmul" in err, err
     assert not (tmp_path / "x").exists()
+
+    # An x86 CPU without VNNI sums int8 pairs in saturating int16: the product is wrong, so int8 is refused
+    # (and the exported runtime refuses an int8 package there); weights="auto" falls back to float32.
+    monkeypatch.setattr(torch, "_int_mm", saturating)
+    with pytest.raises(ValueError, match=r"int8 matmul is not exact \(off by \d+ on a probe"):
+        policy.optimize_for_inference(weights="int8")
+    with caplog.at_level(logging.INFO, logger="cdp"):
+        policy.optimize_for_inference(weights="auto", threads=1)
+    assert not policy.sampler.quantized and "weights='auto'): float32, as this CPU's int8 matmul" in caplog.text
 
 
 @pytest.mark.parametrize("ms, chosen", [({None: 10.0, "int8": 8.5}, True), ({None: 10.0, "int8": 9.5}, False)])

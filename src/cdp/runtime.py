@@ -70,6 +70,30 @@ def check_seal(folder: pathlib.Path, meta: dict) -> None:
                              "damaged or swapped file); export the policy again")
 
 
+def int8_wrong() -> str | None:
+    """Why this process's int8 matmul (``torch._int_mm``) is not exact, or None where it is.
+
+    On an x86 CPU without VNNI (or with oneDNN capped below it, ``ONEDNN_MAX_CPU_ISA=AVX2``) oneDNN sums
+    int8 pairs in saturating int16 (``vpmaddubsw``): products of int8 layers came out 72568 off on a probe
+    of 256 products of +-127, and the policy's actions with them.
+    """
+    g = torch.Generator().manual_seed(0)
+    a = torch.randint(-127, 128, (9, 256), dtype=torch.int8, generator=g)
+    b = torch.randint(-127, 128, (256, 64), dtype=torch.int8, generator=g)
+    a[:, :2], b[:2] = 127, -127  # the pairs that saturate int16 first
+    try:
+        got = torch._int_mm(a, b)
+    except (AttributeError, RuntimeError, NotImplementedError) as error:
+        return f"this torch {torch.__version__} has no int8 matmul on the CPU (torch._int_mm: " \
+               f"{str(error).splitlines()[0] if str(error) else type(error).__name__})"
+    off = (got.double() - a.double() @ b.double()).abs().max().item()
+    if off:
+        return (f"this CPU's int8 matmul is not exact (off by {off:.0f} on a probe: its kernels sum int8 pairs in "
+                "saturating int16, as x86 CPUs without VNNI do, or oneDNN is capped below VNNI by "
+                "ONEDNN_MAX_CPU_ISA)")
+    return None
+
+
 def load_program(folder: pathlib.Path, name: str, aot: bool = True, files=None):
     """The callable ``name`` of an export folder: its AOTInductor package when there is one (and ``aot``; and,
     given the manifest's ``files``, when the export wrote it), else the program."""
@@ -134,6 +158,11 @@ class ExportedPolicy:
             raise ValueError(f"ExportedPolicy: {meta_path} has format {got!r}, this runtime reads "
                              f"{FORMAT!r}; export the policy again with this cdp")
         check_seal(self.folder, self.meta)
+        if self.meta.get("weights") == "int8":
+            why = int8_wrong()
+            if why:
+                raise RuntimeError(f"ExportedPolicy: {self.folder} runs int8 layers, and {why}; export it with "
+                                   "weights='float32' for this computer")
         self.encode = load_program(self.folder, "encode", aot, self.meta["files"])
         self.ar_step = load_program(self.folder, "ar_step", aot, self.meta["files"])
         self.deterministic = deterministic

@@ -160,10 +160,16 @@ def optimize(sampler, dtype: torch.dtype | str | None = None, batch_sizes=(), n_
     if weights is not None and dtype not in (None, torch.float32):
         raise ValueError(f"optimize_for_inference: weights={weights!r} computes its products in int8 and the rest "
                          f"in float32; it does not combine with dtype={dtype!r}")
-    if weights is not None:
+    if weights == "int8":
         quant.check_int8(sampler.schedule.alphas_cumprod.device)
-    if weights == "auto":
-        return optimize_int8_either(sampler, batch_sizes, n_tokens, threads)
+    elif weights == "auto":
+        try:
+            quant.check_int8(sampler.schedule.alphas_cumprod.device)
+        except ValueError as why:  # no exact int8 product here: float32, said in the log
+            log.info("optimize_for_inference(weights='auto'): float32, as %s", str(why).removeprefix("weights='int8': "))
+            weights = None
+        else:
+            return optimize_int8_either(sampler, batch_sizes, n_tokens, threads)
     if dtype == "auto":
         return optimize_either(sampler, batch_sizes, n_tokens, threads)
     sampler.eval()

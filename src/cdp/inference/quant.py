@@ -25,9 +25,12 @@ dependency, and its reference is the three lines of :meth:`Int8Linear.reference`
 from __future__ import annotations
 
 import copy
+import functools
 
 import torch
 from torch import nn
+
+from ..runtime import int8_wrong
 
 __all__ = ["Int8Linear", "MIN_WIDTH", "check_int8", "quantize_int8"]
 
@@ -98,17 +101,43 @@ class Int8Linear(nn.Module):
 
 
 def check_int8(device) -> None:
-    """Refuse, in one line, a device where the int8 product does not run (this torch or this device)."""
+    """Refuse, in one line, a device where the int8 product is missing or not exact (eager or compiled)."""
     device = torch.device(device)
     if device.type != "cpu":
         raise ValueError(f"weights='int8': int8 layers are for CPU deployment, and this policy is on {device}; "
                          "on a GPU use dtype=torch.bfloat16")
+    why = int8_wrong() or _compiled_int8_wrong()
+    if why:
+        raise ValueError(f"weights='int8': {why}; use float32 (weights='auto' chooses it)")
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled_int8_wrong() -> str | None:
+    """Why Inductor's int8 matmul is not exact in this process, or None (compiled once: a few seconds).
+
+    With torch's kernels capped at AVX2 (``ATEN_CPU_CAPABILITY=avx2``) on an AVX-512 VNNI EPYC, eager
+    ``_int_mm`` was exact and the compiled one returned NaN (torch 2.13).
+    """
+    from torch._inductor import config
+
+    from .kernels import AUTOTUNE, cpp_gemm_template
+
+    g = torch.Generator().manual_seed(1)
+    a = torch.randint(-127, 128, (9, 256), dtype=torch.int8, generator=g)
+    b = torch.randint(-127, 128, (256, 64), dtype=torch.int8, generator=g)
+    a[:, :2], b[:2] = 127, -127
+    step = torch.compile(lambda x, w: torch._int_mm(x, w).float() * 0.5, dynamic=False)
     try:
-        torch._int_mm(torch.ones(2, 32, dtype=torch.int8), torch.ones(32, 32, dtype=torch.int8))
-    except (AttributeError, RuntimeError, NotImplementedError) as error:
-        raise ValueError(f"weights='int8': this torch {torch.__version__} has no int8 matmul on the CPU "
-                         f"(torch._int_mm: {str(error).splitlines()[0] if str(error) else type(error).__name__})"
-                         ) from None
+        with cpp_gemm_template(True), config.patch(freezing=True, **AUTOTUNE):  # as the step compiles
+            got = step(a, b)
+    except Exception as error:  # noqa: BLE001  (any compiler failure means: not here)
+        return f"Inductor cannot compile this torch's int8 matmul here ({type(error).__name__}: " \
+               f"{str(error).splitlines()[0] if str(error) else ''})"
+    off = (got.double() - (a.double() @ b.double()) * 0.5).abs().max().item()
+    if not off == 0:  # NaN too
+        return (f"Inductor's compiled int8 matmul is not exact here (off by {off:.0f} on a probe; with torch's "
+                "kernels capped below AVX-512, ATEN_CPU_CAPABILITY, it returned NaN)")
+    return None
 
 
 def quantize_int8(module: nn.Module) -> nn.Module:
