@@ -194,11 +194,13 @@ class CausalDiffusionPolicy(TensorDictSequential):
         its AR step is at least 10 % faster (read the choice back as
         ``policy.sampler.compute_dtype``). ``weights="int8"`` runs the
         transformer's linear layers on int8 weights (per output channel)
-        and int8 activations (per row, at each call), on a CPU: 0.48x
+        and int8 activations (per row, at each call), on a CPU: 0.46x
         float32's AR step at batch 1 on an AVX-512 VNNI EPYC, actions within
-        a few 1e-2 (normalised) of float32's (``benchmarks/results/int8.md``);
-        the policy and its state dict stay float32. ``weights="auto"``
-        compiles both and keeps int8 only where it is >= 10 % faster here.
+        0.01 (normalised) of float32's on trained checkpoints
+        (``benchmarks/results/int8*.md``); refused where this CPU's int8
+        product is not exact (x86 without VNNI). The policy and its state
+        dict stay float32. ``weights="auto"`` compiles both and keeps int8
+        only where it is >= 10 % faster here.
         """
         self.eval()
         self.sampler.optimize_for_inference(dtype, batch_sizes=batch_sizes, n_tokens=self.n_tokens, threads=threads,

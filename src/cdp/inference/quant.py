@@ -9,14 +9,13 @@ that the product runs on int8 units (``torch._int_mm``: int32 sums, VNNI
 on x86) and comes back to float32 through the two scales: W8A8. Bias,
 LayerNorm, attention and the K/V cache stay float32.
 
-Why not weight-only int8 (float32 activations) as the issue first proposed:
-measured on an AMD EPYC (AVX-512 VNNI, 2026-12-24) in the compiled
-official-size step, ``F.linear(x, w_int8.to(x.dtype)) * scale`` is
-constant-folded by Inductor's freezing back into float32 weights (no int8
-in the generated code: 1.04x float32's time), torchao's
-``Int8WeightOnlyConfig`` the same (1.08x), and ``torch._weight_int8pack_mm``,
-the op that keeps int8, ran 20x slower than float32 on float32 inputs.
-W8A8 ran 0.48-0.52x float32's time with ours, 0.70x with torchao 0.18's
+Why not weight-only int8 (float32 activations): measured on an AMD EPYC
+(AVX-512 VNNI, 2026-12-24) in the compiled official-size step,
+``F.linear(x, w_int8.to(x.dtype)) * scale`` is constant-folded by Inductor's
+freezing back into float32 weights (no int8 in the generated code: 1.04x
+float32's time), torchao's ``Int8WeightOnlyConfig`` the same (1.04x), and
+``torch._weight_int8pack_mm``, the op that keeps int8, ran 20x slower than
+float32 on float32 inputs. W8A8 ran 0.46x float32's time with ours, 0.65x with torchao 0.18's
 ``Int8DynamicActivationInt8WeightConfig``, whose actions were also 3x
 further from float32's (max 0.115 against 0.041, normalised, over one AR
 step of random official-size weights). Ours is 40 lines with no
