@@ -70,6 +70,15 @@ def check_seal(folder: pathlib.Path, meta: dict) -> None:
                              "damaged or swapped file); export the policy again")
 
 
+def int8_probe():
+    """Two int8 operands whose product saturates an int16 pair sum first: (9, 256) and (256, 64)."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randint(-127, 128, (9, 256), dtype=torch.int8, generator=g)
+    b = torch.randint(-127, 128, (256, 64), dtype=torch.int8, generator=g)
+    a[:, :2], b[:2] = 127, -127
+    return a, b
+
+
 def int8_wrong() -> str | None:
     """Why this process's int8 matmul (``torch._int_mm``) is not exact, or None where it is.
 
@@ -77,10 +86,7 @@ def int8_wrong() -> str | None:
     int8 pairs in saturating int16 (``vpmaddubsw``): products of int8 layers came out 72568 off on a probe
     of 256 products of +-127, and the policy's actions with them.
     """
-    g = torch.Generator().manual_seed(0)
-    a = torch.randint(-127, 128, (9, 256), dtype=torch.int8, generator=g)
-    b = torch.randint(-127, 128, (256, 64), dtype=torch.int8, generator=g)
-    a[:, :2], b[:2] = 127, -127  # the pairs that saturate int16 first
+    a, b = int8_probe()
     try:
         got = torch._int_mm(a, b)
     except (AttributeError, RuntimeError, NotImplementedError) as error:

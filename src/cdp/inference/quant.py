@@ -29,7 +29,7 @@ import functools
 import torch
 from torch import nn
 
-from ..runtime import int8_wrong
+from ..runtime import int8_probe, int8_wrong
 
 __all__ = ["Int8Linear", "MIN_WIDTH", "check_int8", "quantize_int8"]
 
@@ -121,10 +121,7 @@ def _compiled_int8_wrong() -> str | None:
 
     from .kernels import AUTOTUNE, cpp_gemm_template
 
-    g = torch.Generator().manual_seed(1)
-    a = torch.randint(-127, 128, (9, 256), dtype=torch.int8, generator=g)
-    b = torch.randint(-127, 128, (256, 64), dtype=torch.int8, generator=g)
-    a[:, :2], b[:2] = 127, -127
+    a, b = int8_probe()
     step = torch.compile(lambda x, w: torch._int_mm(x, w).float() * 0.5, dynamic=False)
     try:
         with cpp_gemm_template(True), config.patch(freezing=True, **AUTOTUNE):  # as the step compiles
