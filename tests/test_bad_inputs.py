@@ -526,3 +526,42 @@ def test_a_second_optimize_call_keeps_the_first_ones_graphs_and_the_actor_reuses
         next(policy.sampler.parameters()).mul_(1.01)  # in place, as load_state_dict writes
     policy.optimize_for_inference(batch_sizes=(4,), threads=1)
     assert sorted(warmed) == [1, 2, 4], "new weights: frozen graphs of the old ones must not be kept"
+
+
+@pytest.mark.parametrize("n_valid", [4, 8])  # 8 = the history: the cache the next AR step reads is empty
+def test_envs_out_of_phase_reuse_the_full_batch_graphs_compiled_at_the_call(n_valid):
+    """Two envs whose episodes end at different steps need AR steps for one row at a time. With the step
+    compiled for batch 2 only (what `cdp eval --num-envs 2 --optimize` compiles), such a step ran at batch 1
+    and compiled anew inside the episode (tens of seconds, unlogged: the quickstart's 2-env evaluation took
+    96 s for its first episode, 2 s now). It now runs at the full batch (the row repeated) and keeps its row,
+    with the eager actor's actions; the actor's cache, a view of the last step's, is packed first (Dynamo
+    guards strides, of an empty cache's too)."""
+    from tensordict import TensorDict
+    from torch._dynamo.utils import counters
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from cdp import CDPActor
+
+    policy = make_policy(d_model=16, n_layers=1, n_heads=2, num_inference_steps=2, n_valid=n_valid)
+    obs = torch.randn(14, 2, 2, OBS, generator=torch.Generator().manual_seed(6))
+    init = torch.zeros(14, 2, 1, dtype=torch.bool)
+    init[0] = True
+    init[5, 0] = True  # env 0's episode ends at step 5: from then on the envs' AR steps fall on other steps
+
+    def run():
+        actor = CDPActor(policy)
+        td = actor.make_tensordict_primer().primers.zero().expand(2).clone()
+        out = []
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            for t in range(obs.shape[0]):
+                td.update(TensorDict({"observation": obs[t], "is_init": init[t]}, batch_size=[2]))
+                td = actor(td)
+                out.append(td["action"].clone())
+        return torch.stack(out)
+
+    eager = run()
+    policy.optimize_for_inference(batch_sizes=(2,), threads=1)
+    graphs = counters["stats"]["unique_graphs"]
+    got = run()
+    assert counters["stats"]["unique_graphs"] == graphs, "an AR step for one env compiled a batch-1 graph"
+    torch.testing.assert_close(got, eager, atol=1e-5, rtol=0)

@@ -314,9 +314,18 @@ class CDPActor(TensorDictModuleBase):
             return new if idx is None else x.index_copy(0, idx, new)
 
         # The cache holds the slots that stay in the window; the n_new newest are computed in the first step.
+        n = None if idx is None else idx.shape[0]
+        if idx is not None and sampler._compiled is not None:
+            # Envs out of phase (an episode ended early) need AR steps for some rows only. A compiled step
+            # compiles each batch size anew (tens of seconds, unlogged inside an episode, and toward the
+            # recompile limit), so it runs at the full batch with the first row repeated, and keeps n rows:
+            # rows are independent, and at a few rows the step costs the same.
+            idx = torch.cat([idx, idx[:1].expand(obs_tokens.shape[0] - n)])
         past = rows(kv) if self.use_cache else None
         targets, new_kv = sampler.sample(rows(obs_tokens), rows(hist), rows(mask), rows(chunk_obs).to(obs_tokens.dtype),
                                          rows(pos), past_kv=past)
+        if n is not None:
+            idx, targets, new_kv = idx[:n], targets[:n], None if new_kv is None else new_kv[:n]
         bad = ~torch.isfinite(targets).flatten(1).all(1)                      # (B_ar,)
         if bool(bad.any()):  # one sync per AR step; the error leaves every state untouched (out of place)
             rows_bad = bad.nonzero().reshape(-1)

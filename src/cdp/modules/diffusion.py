@@ -133,6 +133,19 @@ class NoiseSchedule(nn.Module):
 
 
 
+def _packed(t: torch.Tensor) -> torch.Tensor:
+    """``t`` with the strides of a new tensor of its shape (copied only if it has others).
+
+    Dynamo guards a compiled graph on its inputs' strides, of size-1 and size-0 dims too, where
+    ``contiguous()`` returns a view as it is (a batch-1 view, the empty cache of ``history == n_valid``).
+    """
+    strides, step = [], 1
+    for size in reversed(t.shape):
+        strides.append(step)
+        step *= max(size, 1)
+    return t if t.stride() == tuple(reversed(strides)) else t.clone(memory_format=torch.contiguous_format)
+
+
 class DiffusionSampler(TensorDictModuleBase):
     """Denoises the M targets with the causal action transformer.
 
@@ -248,9 +261,11 @@ class DiffusionSampler(TensorDictModuleBase):
         B = obs_tokens.shape[0]
         L = history_mask.shape[1]
         # A compiled step's graphs are guarded on their inputs' strides and requires_grad: an actor called
-        # outside no_grad (its encoder's tokens require grad) or handing in another view of its chunk tokens
-        # would compile again, silently, at its first step, although optimize_for_inference compiled that shape.
+        # outside no_grad (its encoder's tokens require grad), or handing in a view of its chunk tokens or of
+        # its K/V cache, would compile again, silently, although optimize_for_inference compiled that shape.
         obs_tokens, history, history_obs_tokens = (t.detach() for t in (obs_tokens, history, history_obs_tokens))
+        if past_kv is not None:  # an actor keeps the slice of last step's cache that stays in the window: a view
+            past_kv = _packed(past_kv.detach())                               # (B, layers, 2, H, l, d)
         if noise is None:
             noise = initial_noise((B, cfg.horizon, self.action_dim), obs_tokens, generator)
         x = noise
@@ -282,10 +297,8 @@ class DiffusionSampler(TensorDictModuleBase):
         n_obs = history_obs_tokens.shape[1]  # all L/c chunks, or (cached) only the newest n_new/c ones
         empty_hist = history[:, :0]
         if past_kv is not None:
-            # A copy, not a view: Dynamo guards on strides, of size-1 dims too, and a view's depend on how many
-            # chunks the caller kept (contiguous() returns a batch-1 view as it is).
-            newest_obs = history_obs_tokens[:, n_obs - n_new // cfg.chunk:].clone(
-                memory_format=torch.contiguous_format)                      # (B, n_new/c, T_mem, D)
+            # Packed: a view's strides depend on how many chunks the caller kept.
+            newest_obs = _packed(history_obs_tokens[:, n_obs - n_new // cfg.chunk:])  # (B, n_new/c, T_mem, D)
             empty_obs = newest_obs[:, :0]
         with settings():
             for i in range(len(timesteps)):
