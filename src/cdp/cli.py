@@ -483,8 +483,12 @@ def cmd_train(args, extra_eval=None):
         given |= set(preset["model"]) | set(preset["train"])
     _at_least("--steps", args.steps, 1)
     _at_least("--eval-episodes", args.eval_episodes, 0)
+    _at_least("--eval-every", getattr(args, "eval_every", None), 1)
     if args.steps is not None:
         train["steps"] = args.steps
+    if getattr(args, "eval_every", None) is not None:
+        train["eval_every"] = args.eval_every
+        given.add("eval_every")
     if args.device:
         _check_device(args.device)
         train["device"] = args.device
@@ -546,11 +550,14 @@ def _train(args, dataset, env_name, obs, preset, config, tcfg, out, ckpt, notes=
     eval_cfg = preset.get("eval", {})
     eval_episodes = args.eval_episodes if args.eval_episodes is not None else eval_cfg.get("episodes", tcfg.eval_episodes)
     if env_name is None:  # an imported dataset for no registered env: shapes come from the dataset
-        if args.eval_episodes:
-            raise CLIError(f"--eval-episodes needs --env: {args.data} names no env to evaluate in")
+        for flag, value in (("--eval-episodes", args.eval_episodes), ("--eval-every", getattr(args, "eval_every", None))):
+            if value:
+                raise CLIError(f"{flag} needs --env: {args.data} names no env to evaluate in")
         eval_episodes, eval_steps = 0, None
     else:
         eval_steps = eval_cfg.get("max_steps") or eval_max_steps(env_name, dataset.meta.get("max_steps", tcfg.eval_max_steps))
+    if getattr(args, "eval_every", None) and not eval_episodes:
+        raise CLIError("--eval-every evaluates with --eval-episodes episodes each time; --eval-episodes is 0")
     env_kwargs = dataset.meta.get("env_kwargs", {})
 
     def eval_fn(p):
@@ -621,6 +628,7 @@ def cmd_eval(args):
     from .policy import CausalDiffusionPolicy, read_checkpoint
 
     _at_least("--episodes", args.episodes, 1)
+    _at_least("--top-k", args.top_k, 1)
     _at_least("--video", args.video, 0)
     _at_least("--num-envs", args.num_envs, 1)
     if args.num_envs > args.episodes:
@@ -752,12 +760,30 @@ def _eval(args, out: Path):
     for r in results:
         print(f"| {r['env']} | {r['obs']} | {r['noise']} | {shown} | {r['episodes']} | {r['success_rate']:.0%} | "
               f"{r['mean_return']:.1f} | {r['mean_length']:.1f} |")
+    during = _training_evals(ckpt, args.top_k)
     from .folders import write_json_atomic
 
     _check_results_file(out, "--json" if args.json else "the results file")  # made while the episodes ran?
-    write_json_atomic(out, {"format": EVAL_FORMAT, "checkpoint": str(args.checkpoint), "ran": ran, "results": results})
+    write_json_atomic(out, {"format": EVAL_FORMAT, "checkpoint": str(args.checkpoint), "ran": ran, "results": results,
+                            **({"training_evals": during} if during else {})})
     print(f"wrote {out}")
     return results
+
+
+def _training_evals(ckpt, k: int) -> dict | None:
+    """The evaluations a training checkpoint recorded, printed as the final one and the mean of the top ``k``."""
+    from .train import top_k_mean
+
+    evals = ckpt.get("evals") if isinstance(ckpt, dict) else None
+    if not evals or not any("success_rate" in e for e in evals):
+        return None
+    summary = top_k_mean(evals, k)
+    steps = ", ".join(f"{e['step']}: {e['success_rate']:.0%}" for e in sorted(evals, key=lambda e: e["step"])
+                      if "success_rate" in e)
+    print(f"during training ({summary['evaluations']} evaluations; step: success {steps}): final "
+          f"{summary['final']:.0%}, mean of the top {summary['k']} {summary['top_k_mean']:.0%} "
+          f"(best at step {summary['best_step']})")
+    return {**summary, "evals": list(evals)}
 
 
 def cmd_history_use(args):
@@ -910,6 +936,9 @@ def _parser():
                    help="the TorchRL logger the losses and evaluations go to, in --out (default csv)")
     t.add_argument("--eval-episodes", type=int, help="episodes of the evaluations during and after training "
                                                    "(0: none)")
+    t.add_argument("--eval-every", type=int, metavar="N",
+                   help="also evaluate every N steps (the EMA weights; recorded in the logs and the checkpoint, "
+                        "so `cdp eval` can report the paper's mean of the top k)")
     t.add_argument("--quiet", action="store_true", help="no progress bars")
 
     e = sub.add_parser("eval", help="evaluate a checkpoint")
@@ -936,6 +965,9 @@ def _parser():
     e.add_argument("--video-dir", help="where the MP4s go (default: CHECKPOINT.videos/ beside the checkpoint)")
     e.add_argument("--logger", default="none", choices=("csv", "tensorboard", "wandb", "none"),
                    help="also log the results and videos through a TorchRL logger")
+    e.add_argument("--top-k", type=int, default=5, metavar="K",
+                   help="of the evaluations the run made during training (`cdp train --eval-every`), report the "
+                        "final one and the mean of the best K (the paper's metric; default 5)")
     e.add_argument("--quiet", action="store_true", help="no progress bars")
 
     i = sub.add_parser("import", help="external demonstrations (Minari, LeRobot, zarr, HDF5) to a dataset folder")

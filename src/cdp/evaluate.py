@@ -57,6 +57,11 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
              degrade: dict | None = None) -> dict:
     """Success rate, mean return, mean best-step reward and mean length of ``policy`` on ``episodes`` episodes.
 
+    ``policy`` is a :class:`~cdp.CausalDiffusionPolicy` (run through a :class:`~cdp.CDPActor`), or any
+    other TorchRL actor (a ``TensorDictModuleBase`` that reads the env's observation keys and writes
+    ``"action"``: another library's policy behind an adapter) with an ``obs_frames`` attribute, the
+    frames it reads on each observation; both then run the same episodes with the same seeds.
+
     Episodes end at their first success (MetaWorld's evaluation rule) or at
     ``max_steps``. Each of the ``n_envs`` envs (a ``ParallelEnv`` when more
     than one) runs the same number of episodes, so the fast, successful
@@ -100,7 +105,13 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
 
     # Read here, not in make(): a ParallelEnv pickles make() for its workers, and with it anything it closes
     # over; an optimised policy (its compiled step) does not pickle.
-    obs_frames = policy.config.obs_frames
+    from .policy import CausalDiffusionPolicy
+
+    ours = isinstance(policy, CausalDiffusionPolicy)
+    obs_frames = policy.config.obs_frames if ours else getattr(policy, "obs_frames", None)
+    if isinstance(obs_frames, bool) or not isinstance(obs_frames, int) or obs_frames < 1:
+        raise ValueError(f"evaluate: {type(policy).__name__} is not a CausalDiffusionPolicy, so it must say the frames "
+                         f"it reads on each observation as a positive int `obs_frames` (got {obs_frames!r})")
 
     def make(i=0):
         temporal = tuple(temporal_degradation(n, str(v), seed=seed + 1000 * i + j)
@@ -122,11 +133,11 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
         env.set_seed(seed)
     was_training = policy.training
     policy.eval()
-    actor = CDPActor(policy, use_cache=use_cache)
+    actor = CDPActor(policy, use_cache=use_cache) if ours else policy
     quota = math.ceil(episodes / n_envs)
     # The policy's sampling noise comes from torch's RNG: seeded here, so one seed is one evaluation (the same
     # episodes and the same noise), and restored after, so an evaluation mid-training leaves the run's RNG alone.
-    device = next(policy.parameters()).device
+    device = next(iter(policy.parameters()), torch.empty(0)).device
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(seed)
         collector = Collector(env, actor, frames_per_batch=max_steps * n_envs, total_frames=-1,

@@ -29,7 +29,7 @@ from .policy import CausalDiffusionPolicy, atomic_save, read_checkpoint
 log = logging.getLogger(__name__)
 
 __all__ = ["TrainConfig", "Trainer", "EMA", "CHECKPOINT", "RunFolderError", "claim_run_folder", "run_lock",
-           "estimate_train_bytes"]
+           "estimate_train_bytes", "top_k_mean"]
 
 CHECKPOINT = "checkpoint.pt"
 TRAIN_FORMAT = "cdp.TrainCheckpoint"
@@ -277,6 +277,9 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, schedule)
         self.step = 0
         self.train_seconds = 0.0  # wall time in training steps, summed over resumes (what the run cost)
+        # Each evaluation made during training, {"step": s, "success_rate": ...}: kept in the checkpoint, so that
+        # the paper's metric (the mean of the top k of the evaluations, `top_k_mean`) survives a resume.
+        self.evals: list[dict] = []
         self.ema = None
         self.loss_module = _Loss(self.policy)
         if self.world > 1:
@@ -340,6 +343,7 @@ class Trainer:
             "rng": rng,
             "step": self.step,
             "train_seconds": self.train_seconds,
+            "evals": list(self.evals),
             "train_config": self.config.to_dict(),
             "run": self.run_info,
         }
@@ -372,6 +376,7 @@ class Trainer:
                                  else ckpt["rng"]["noise"].cpu())
         self.step = ckpt["step"]
         self.train_seconds = float(ckpt.get("train_seconds", 0.0))  # checkpoints before it: from this resume on
+        self.evals = [dict(e) for e in ckpt.get("evals", [])]
         self._resumed = True
         if self.rank == 0:
             _trim_csv_logs(self.out, self.step)
@@ -448,16 +453,19 @@ class Trainer:
                 bar.set_postfix(loss=f"{metrics['train/loss']:.4f}")
                 self._log(metrics)
                 t0, window = time.time(), []
-            if self.step % cfg.checkpoint_every == 0 or self.step == end:
-                self.save()
             if self.eval_fn is not None and self.rank == 0 and (
                     (cfg.eval_every and self.step % cfg.eval_every == 0) or self.step == cfg.steps):
                 result = self.eval_fn(self.ema.model)
-                self._log({f"eval/{k}": v for k, v in result.items() if isinstance(v, (int, float))})
+                numbers = {k: v for k, v in result.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+                self._log({f"eval/{k}": v for k, v in numbers.items()})
+                self.evals = [e for e in self.evals if e["step"] != self.step] + [{"step": self.step, **numbers}]
                 frames = result.pop("frames", None)
                 if frames is not None and self.logger is not None:
                     log_video(self.logger, "eval/rollout", frames[None], self.step)  # (1, T, C, H, W)
                 metrics.update({f"eval/{k}": v for k, v in result.items()})
+            # After the evaluation of this step, so that the checkpoint holds it.
+            if self.step % cfg.checkpoint_every == 0 or self.step == end:
+                self.save()
         bar.close()
         if self.world > 1:
             self._check_ranks_agree()
@@ -484,6 +492,29 @@ class Trainer:
         for k, v in metrics.items():
             if isinstance(v, (int, float)):
                 self.logger.log_scalar(k, float(v), step=self.step)
+
+
+def top_k_mean(evals, k: int = 5, key: str = "success_rate") -> dict:
+    """The final evaluation and the mean of the best ``k`` of ``evals`` (a run's ``Trainer.evals``).
+
+    The paper (as 3D Diffusion Policy) reports the mean of the top 5 of the evaluations made during
+    training; a single final checkpoint is what a user deploys. Both, so a result can be set beside
+    either. With fewer than ``k`` evaluations the mean is over all of them (``"k"`` says how many).
+
+    Example:
+        >>> top_k_mean([{"step": 100, "success_rate": 0.2}, {"step": 200, "success_rate": 0.6},
+        ...             {"step": 300, "success_rate": 0.4}], k=2)
+        {'final': 0.4, 'top_k_mean': 0.5, 'k': 2, 'evaluations': 3, 'best_step': 200}
+    """
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ValueError(f"top_k_mean: k must be a positive integer, got {k!r}")
+    scored = [e for e in evals if key in e]
+    if not scored:
+        raise ValueError(f"top_k_mean: no evaluation records {key!r} (evaluations: {len(evals)})")
+    ordered = sorted(scored, key=lambda e: e["step"])
+    best = sorted(ordered, key=lambda e: -e[key])[:k]
+    return {"final": ordered[-1][key], "top_k_mean": sum(e[key] for e in best) / len(best), "k": len(best),
+            "evaluations": len(ordered), "best_step": best[0]["step"]}
 
 
 def make_logger(kind: str, out: Path, name: str = "cdp"):

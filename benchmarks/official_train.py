@@ -1,0 +1,248 @@
+"""The official CDP3 and DP3 trained beside ours: the same demonstrations, budget, evaluation episodes and seeds.
+
+    python benchmarks/official_train.py --official PATH [--tasks disassemble bin-picking] [--seeds 0 1 2]
+        [--steps 800] [--batch-size 32] [--quick] [--report-only] [--dry-run]
+
+``PATH`` is a folder of the official code (GaavaMa/Causal-Diffusion-Policy: the folder that holds its
+``diffusion_policy`` package). Nothing of it is copied here (``_official.py`` imports it, shims its old pins,
+and adapts cdp's data and envs to it); it needs ``pip install einops termcolor diffusers``.
+
+The four methods of a seed share everything a seed varies: ``paper_table.py``'s demonstrations (10 scripted
+expert episodes of 200 steps, 128-point clouds + the 4-d robot state), its gradient steps and batch, and its
+evaluation (20 episodes at 3 evenly spaced checkpoints, env seeds ``100000 + 1000 * seed``). Ours (CDP3, DP3:
+ours with history 0) are ``paper_table.py``'s runs (read from ``results/paper_table_runs.json``, run here
+where missing); the official ones are trained here with their own ``compute_loss``, optimiser, cosine
+schedule and EMA, and evaluated through :class:`_official.OfficialActor` in :func:`cdp.evaluate.evaluate`.
+
+The reduced size, one for all four (the CPU cannot train the official size: ``official_settings``):
+width 128, 4 layers, 4 heads (ours and the official CDP3); DP3's U-Net at down_dims (64, 128, 256); the
+official models condition on ``--obs-steps`` 8 frames (their ``n_obs_steps``: action history and observation
+frames both; ours: 20 past actions, 2 frames) and act ``--action-steps`` 4 at a time (ours: chunk 4); the
+official CDP3 samples with 10 noise levels (its TEDi sampler steps each position one training level a call,
+so its inference steps equal its training steps: its 100 cost 100 transformer passes a chunk, 22 s an episode
+here). Peak LR 1e-3 with 80 warmup steps for all four (the official 1e-4 with 1000 / 500 warmup steps would
+not finish warming up in 800 steps).
+
+Each finished run goes into ``results/official_train_runs.json`` at once and its evaluations into the work
+folder as they end, with a checkpoint at each, so a stopped command continues where it stopped.
+Writes ``results/official_train.md`` and ``official_train.png`` (success against steps, all four).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from _common import RESULTS, header, save_fig, set_threads, write
+from _official import OfficialActor, OfficialTrainer, load_official, official_settings
+from _study import T95, Partial, Record, paired, print_left, run_plan, std
+
+PAPER = {"bin-picking": (43, 38), "box-close": (54, 42), "disassemble": (83, 69), "reach": (39, 24)}  # CDP3, DP3
+KINDS = ("official-cdp3", "official-dp3", "ours-cdp3", "ours-dp3")
+LABEL = {"official-cdp3": "official CDP3", "official-dp3": "official DP3", "ours-cdp3": "our CDP3", "ours-dp3": "our DP3"}
+
+
+def run_key(task, kind, seed) -> str:
+    return f"{task}/{kind}/seed{seed}"
+
+
+def settings(kind: str, args) -> dict:
+    st = official_settings(kind.removeprefix("official-"), n_obs_steps=args.obs_steps, n_action_steps=args.action_steps,
+                           width=args.width, layers=args.layers, down_dims=args.down_dims, lr=args.lr, warmup=args.warmup)
+    if st["kind"] == "cdp3":
+        st["scheduler"]["num_train_timesteps"] = st["policy"]["num_inference_steps"] = args.cdp3_levels
+    return st
+
+
+def demos(task: str, seed: int, args):
+    """paper_table.py's dataset of this task and seed (the same call, so the same episodes)."""
+    import paper_table
+
+    return paper_table.dataset(args.work / "data", task, "point_cloud", args, seed)
+
+
+def run_official(task: str, kind: str, seed: int, off, args) -> dict:
+    """Train one official policy to ``args.steps``, evaluating its EMA at ``args.evals`` evenly spaced steps;
+    resumes from its last evaluation (the checkpoint written there)."""
+    from cdp.evaluate import evaluate
+
+    ds = demos(task, seed, args)
+    name = f"{task}-{kind}-seed{seed}"
+    part = Partial(args.work / "partial" / f"{name}.json")
+    ckpt = args.work / name / "checkpoint.pt"
+    trainer = OfficialTrainer(off, settings(kind, args), ds, steps=args.steps, batch_size=args.batch_size, seed=seed)
+    at = [args.steps * k // args.evals for k in range(1, args.evals + 1)]
+    evals = part.data.setdefault("evals", [])
+    if evals and ckpt.exists() and torch.load(ckpt, weights_only=False)["step"] == at[len(evals) - 1]:
+        trainer.resume(ckpt)
+    else:
+        evals.clear()
+    t0 = time.time()
+    for k in range(len(evals), args.evals):
+        trainer.fit(at[k] - trainer.step)
+        trainer.save(ckpt)
+        r = evaluate(OfficialActor(trainer.ema_model), f"metaworld/{task}", "point_cloud", episodes=args.eval_episodes,
+                     max_steps=args.max_steps, seed=100_000 + 1000 * seed, env_kwargs=ds.meta.get("env_kwargs", {}))
+        evals.append(r["success_rate"])
+        part.data.setdefault("successes", []).append(r["successes"])
+        part.keep()
+    best = sorted(evals, reverse=True)[: args.best]
+    return {"task": task, "kind": kind, "seed": seed, "evals": list(evals), "steps_at": at, "final": evals[-1],
+            "score": sum(best) / len(best), "successes": part.data.get("successes", []),
+            "seconds": round(time.time() - t0), "train_seconds": round(trainer.train_seconds),
+            "final_loss": statistics.mean(trainer.losses[-50:]),
+            "params": sum(p.numel() for p in trainer.model.parameters())}
+
+
+def run_ours(task: str, kind: str, seed: int, args) -> dict:
+    """Ours from paper_table.py's record where it is there, else trained here with paper_table.run_one."""
+    import paper_table
+
+    policy = "cdp" if kind == "ours-cdp3" else "dp"
+    recorded = Record(RESULTS / f"{args.ours}_runs.json").read().get(paper_table.run_key(task, "point_cloud", policy, seed))
+    r = recorded or paper_table.run_one(task, "point_cloud", policy, demos(task, seed, args), args, args.work, seed)
+    evals = list(r["evals"])
+    return {"task": task, "kind": kind, "seed": seed, "evals": evals,
+            "steps_at": [args.steps * k // len(evals) for k in range(1, len(evals) + 1)], "final": evals[-1],
+            "score": r["score"], "seconds": r.get("seconds"), "from": f"{args.ours}_runs.json" if recorded else "here"}
+
+
+def report(runs: dict, args, name: str):
+    def scores(task, kind, metric):
+        return {r["seed"]: r[metric] for k, r in runs.items() if r["task"] == task and r["kind"] == kind}
+
+    lines = [f"# The official CDP3 and DP3 beside ours (MetaWorld, point clouds, CPU scale)\n", header(),
+             f"- budget (all four): {args.demos} expert demonstrations per task and seed, {args.steps} gradient steps at "
+             f"batch {args.batch_size}, {args.num_points}-point clouds + the 4-d robot state; ours: width 128, 4 layers, "
+             "history 20, chunk 4, 8 + 4 targets (paper_table.py); the official: width "
+             f"{args.width}, {args.layers} layers (CDP3), U-Net down_dims {tuple(args.down_dims)} (DP3), "
+             f"{args.obs_steps} observation frames and action history, {args.action_steps} actions a chunk, CDP3 with "
+             f"{args.cdp3_levels} noise levels (train = inference, its sampler's rule); peak LR {args.lr}, "
+             f"{args.warmup} warmup steps, cosine, EMA (power 0.75)",
+             f"- protocol: {args.eval_episodes} episodes at {args.evals} checkpoints; **final** = the last checkpoint, "
+             f"**top {args.best}** = the mean of the best {args.best} (the paper: the top 5 of evaluations every 200 of "
+             "3000 epochs); seeds paired (a seed's four runs share demonstrations and evaluation episodes); "
+             "success in %, mean ± std over seeds",
+             f"- record: [{name}_runs.json]({name}_runs.json); the same command resumes, `--report-only` rewrites this\n",
+             "| task | metric | seeds | official CDP3 | official DP3 | our CDP3 | our DP3 | paper CDP3 / DP3 |",
+             "|---|---|---|---|---|---|---|---|"]
+
+    def cell(xs):
+        v = [100 * x for x in xs.values()]
+        return "-" if not v else f"{statistics.mean(v):.0f}" + (f" ± {std(v):.0f}" if len(v) > 1 else "")
+
+    for task in args.tasks:
+        for metric in ("final", "score"):
+            cols = [scores(task, kind, metric) for kind in KINDS]
+            seeds = sorted(set().union(*[set(c) for c in cols]))
+            label = "final" if metric == "final" else f"top {args.best}"
+            paper = "{} / {}".format(*PAPER[task]) if task in PAPER else "-"
+            lines.append(f"| {task} | {label} | {len(seeds)} | " + " | ".join(cell(c) for c in cols) + f" | {paper} |")
+    lines += ["\n## Paired differences (points, ± standard error over seeds; Student's t at 95 %)\n",
+              "| task | metric | difference | value | seeds | verdict | smallest difference this detects |",
+              "|---|---|---|---|---|---|---|"]
+    pairs = (("official-cdp3", "ours-cdp3"), ("official-cdp3", "official-dp3"), ("ours-cdp3", "ours-dp3"),
+             ("official-dp3", "ours-dp3"))
+    for task in args.tasks:
+        for metric in ("final", "score"):
+            for a, b in pairs:
+                p = paired(scores(task, a, metric), scores(task, b, metric), names=(LABEL[a], LABEL[b]))
+                if p is None:
+                    continue
+                m, se, both, ahead, verdict = p
+                # The smallest true difference this many seeds would find at 95 % (two-sided, power 80 %: t + 0.84).
+                mdd = (T95.get(len(both) - 1, 1.96) + 0.84) * se
+                lines.append(f"| {task} | {'final' if metric == 'final' else f'top {args.best}'} | {LABEL[a]} - {LABEL[b]} | "
+                             f"{m:+.1f} ± {se:.1f} | {len(both)} | {verdict} ({LABEL[a]} ahead in {ahead}) | "
+                             f"{mdd:.0f} |")
+    write(name, "\n".join(lines) + "\n" + _plot(runs, args, name))
+
+
+def _plot(runs, args, name) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(args.tasks), figsize=(4.5 * len(args.tasks), 3.6), squeeze=False)
+    for ax, task in zip(axes[0], args.tasks):
+        for kind in KINDS:
+            rs = [r for r in runs.values() if r["task"] == task and r["kind"] == kind]
+            if not rs:
+                continue
+            steps = rs[0]["steps_at"]
+            ys = [[100 * r["evals"][i] for r in rs if len(r["evals"]) > i] for i in range(len(steps))]
+            ax.errorbar(steps, [statistics.mean(y) for y in ys], yerr=[std(y) for y in ys], marker="o", capsize=3,
+                        label=f"{LABEL[kind]} ({len(rs)} seeds)", linestyle="--" if kind.startswith("ours") else "-")
+        ax.set_title(f"{task} (point clouds)")
+        ax.set_xlabel("gradient steps")
+        ax.set_ylabel("success (%)")
+        ax.legend(fontsize=7)
+    return save_fig(fig, name)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--official", type=Path, required=True, help="the folder holding the official diffusion_policy")
+    p.add_argument("--tasks", nargs="*", default=["disassemble", "bin-picking"])
+    p.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
+    p.add_argument("--steps", type=int, default=800)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--warmup", type=int, default=80)
+    p.add_argument("--demos", type=int, default=10)
+    p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument("--num-points", type=int, default=128)
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--evals", type=int, default=3)
+    p.add_argument("--best", type=int, default=2)
+    p.add_argument("--obs-steps", type=int, default=8, help="the official n_obs_steps (history and frames)")
+    p.add_argument("--action-steps", type=int, default=4, help="the official n_action_steps")
+    p.add_argument("--width", type=int, default=128)
+    p.add_argument("--layers", type=int, default=4)
+    p.add_argument("--down-dims", type=int, nargs=3, default=[64, 128, 256])
+    p.add_argument("--cdp3-levels", type=int, default=10, help="the official CDP3's noise levels (its yaml: 100)")
+    p.add_argument("--kinds", nargs="*", default=list(KINDS), choices=KINDS)
+    p.add_argument("--ours", default="paper_table", help="the record of our runs: results/<ours>_runs.json")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--work", type=Path, default=Path("outputs/official_train"))
+    p.add_argument("--name", default="official_train")
+    p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
+    p.add_argument("--report-only", action="store_true")
+    p.add_argument("--dry-run", action="store_true")
+    args = p.parse_args()
+    name = args.name
+    if args.quick:
+        args.steps, args.demos, args.max_steps, args.eval_episodes, args.evals, args.best = 4, 1, 60, 2, 2, 1
+        args.tasks, args.seeds, args.num_points, args.obs_steps, args.action_steps = ["reach"], [0], 32, 2, 2
+        args.width, args.layers, args.down_dims, args.cdp3_levels, args.warmup = 32, 1, [16, 32, 64], 4, 2
+        args.work, args.ours, name = args.work.parent / "official_train_quick", "official_train_quick_ours", \
+            "official_train_quick"
+    args.threads = set_threads(args.threads)
+    record = Record(RESULTS / f"{name}_runs.json")
+    runs = record.read()
+    if args.report_only:
+        return report(runs, args, name)
+    plan = [(task, kind, seed) for seed in args.seeds for task in args.tasks for kind in args.kinds]
+    if args.dry_run:
+        todo = [q for q in plan if run_key(*q) not in runs]
+        return print_left("official_train", len(todo), len(plan), 0.2 * len(todo))
+    off = load_official(args.official)
+
+    def run(q):
+        task, kind, seed = q
+        return run_official(task, kind, seed, off, args) if kind.startswith("official") else run_ours(task, kind, seed, args)
+
+    def recorded(q):
+        Partial(args.work / "partial" / f"{q[0]}-{q[1]}-seed{q[2]}.json").done()
+
+    said = lambda key, r: f"evals {r['evals']} final {r['final']:.2f} score {r['score']:.2f} ({r.get('seconds')} s)"
+    runs = run_plan(plan, record, lambda q: run_key(*q), run, said=said, recorded=recorded)
+    report(runs, args, name)
+
+
+if __name__ == "__main__":
+    main()
