@@ -158,7 +158,35 @@ def report(runs: dict, args, name: str):
                 lines.append(f"| {task} | {'final' if metric == 'final' else f'top {args.best}'} | {LABEL[a]} - {LABEL[b]} | "
                              f"{m:+.1f} ± {se:.1f} | {len(both)} | {verdict} ({LABEL[a]} ahead in {ahead}) | "
                              f"{mdd:.0f} |")
+    lines += ["", *DIFFERENCES]
     write(name, "\n".join(lines) + "\n" + _plot(runs, args, name))
+
+
+# Read from the official code (policy/cdp3.py, model/diffusion/causal_transformer.py, config/cdp3.yaml,
+# env_runner/metaworld_runner.py), not from the paper.
+DIFFERENCES = [
+    "## What the official CDP3 does that the paper's text (and our CDP) does not
+",
+    "1. **A TEDi buffer, one noise level a position** (`DDPMTEDiScheduler`, `get_diff_steps_training`). At its "
+    "own settings (horizon 40, 32 observation steps, 8 actions a chunk) the buffer holds one chunk ahead, so the "
+    "chunk-wise scheme (90 % of its batches) gives that chunk a single noise level: ordinary chunk diffusion. The "
+    "staggered levels only act with several chunks ahead.",
+    "2. **History noise 1/50** (`causal_condition_noise_weight: 50`) where the paper's table says 1/6 (ours).",
+    "3. **History zeroed before an episode's start** (`sample_start_idx`), and the position embedding started at "
+    "`buffer_start_idx` (a frame index into the whole dataset, taken modulo the horizon) or `To - start`.",
+    "4. **32 observation frames** through the point encoder, one cross-attention token each, with their own K/V "
+    "cache (ours: 2 frames into VACA), and 32 past actions (ours: 20).",
+    "5. **100 DDPM steps at inference = its 100 training levels**: its sampler moves each position one training "
+    "level a call, so fewer inference steps are not possible without fewer training levels (ours: 10 DDIM steps "
+    "of 100 levels). At 100 a chunk costs 100 transformer passes; here the reduced size uses 10 levels for both.",
+    "6. **The action one frame late**: it executes the actions at positions `To .. To + Ta - 1` of a window whose "
+    "newest observation is frame `To - 1`, i.e. the demonstrator's action of the next frame (its DP3 takes "
+    "`To - 1`, as ours do).",
+    "7. **Training**: no gradient clipping (ours: 1.0), LR 1e-4 with 1000 warmup steps, cosine, EMA power 0.75 "
+    "up to 0.9999; 3000 epochs (about 96,000 steps at batch 64 on 10 demonstrations of 200 steps).",
+    "8. **Metric**: the mean of the 5 best evaluations of 20 episodes (`SR_test_L5`), one every 200 epochs; "
+    "`cdp train --eval-every` and `cdp eval --top-k` give it for our runs.",
+]
 
 
 def _plot(runs, args, name) -> str:
