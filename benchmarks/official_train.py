@@ -127,7 +127,7 @@ def report(runs: dict, args, name: str):
              "3000 epochs); seeds paired (a seed's four runs share demonstrations and evaluation episodes); "
              "success in %, mean ± std over seeds",
              f"- record: [{name}_runs.json]({name}_runs.json); the same command resumes, `--report-only` rewrites this\n",
-             "| task | metric | seeds | official CDP3 | official DP3 | our CDP3 | our DP3 | paper CDP3 / DP3 |",
+             "| task | metric | seeds (each column) | official CDP3 | official DP3 | our CDP3 | our DP3 | paper CDP3 / DP3 |",
              "|---|---|---|---|---|---|---|---|"]
 
     def cell(xs):
@@ -137,10 +137,10 @@ def report(runs: dict, args, name: str):
     for task in args.tasks:
         for metric in ("final", "score"):
             cols = [scores(task, kind, metric) for kind in KINDS]
-            seeds = sorted(set().union(*[set(c) for c in cols]))
+            seeds = " / ".join(str(len(c)) for c in cols)  # each method's own, in the columns' order
             label = "final" if metric == "final" else f"top {args.best}"
             paper = "{} / {}".format(*PAPER[task]) if task in PAPER else "-"
-            lines.append(f"| {task} | {label} | {len(seeds)} | " + " | ".join(cell(c) for c in cols) + f" | {paper} |")
+            lines.append(f"| {task} | {label} | {seeds} | " + " | ".join(cell(c) for c in cols) + f" | {paper} |")
     lines += ["\n## Paired differences (points, ± standard error over seeds; Student's t at 95 %)\n",
               "| task | metric | difference | value | seeds | verdict | smallest difference this detects |",
               "|---|---|---|---|---|---|---|"]
@@ -165,8 +165,7 @@ def report(runs: dict, args, name: str):
 # Read from the official code (policy/cdp3.py, model/diffusion/causal_transformer.py, config/cdp3.yaml,
 # env_runner/metaworld_runner.py), not from the paper.
 DIFFERENCES = [
-    "## What the official CDP3 does that the paper's text (and our CDP) does not
-",
+    "## What the official CDP3 does that the paper's text (and our CDP) does not\n",
     "1. **A TEDi buffer, one noise level a position** (`DDPMTEDiScheduler`, `get_diff_steps_training`). At its "
     "own settings (horizon 40, 32 observation steps, 8 actions a chunk) the buffer holds one chunk ahead, so the "
     "chunk-wise scheme (90 % of its batches) gives that chunk a single noise level: ordinary chunk diffusion. The "
@@ -217,16 +216,10 @@ def main():
     p.add_argument("--official", type=Path, required=True, help="the folder holding the official diffusion_policy")
     p.add_argument("--tasks", nargs="*", default=["disassemble", "bin-picking"])
     p.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
-    p.add_argument("--steps", type=int, default=800)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
+    import paper_table
+
+    paper_table.add_budget(p)  # the budget and protocol of the runs of ours this study pairs with
     p.add_argument("--warmup", type=int, default=80)
-    p.add_argument("--demos", type=int, default=10)
-    p.add_argument("--max-steps", type=int, default=200)
-    p.add_argument("--num-points", type=int, default=128)
-    p.add_argument("--eval-episodes", type=int, default=20)
-    p.add_argument("--evals", type=int, default=3)
-    p.add_argument("--best", type=int, default=2)
     p.add_argument("--obs-steps", type=int, default=8, help="the official n_obs_steps (history and frames)")
     p.add_argument("--action-steps", type=int, default=4, help="the official n_action_steps")
     p.add_argument("--width", type=int, default=128)

@@ -109,17 +109,20 @@ def _todo_cost(todo, runs) -> float:
     return seconds / 3600
 
 
+BUDGET = (("--steps", int, 800), ("--batch-size", int, 32), ("--lr", float, 1e-3), ("--demos", int, 10),
+          ("--max-steps", int, 200), ("--num-points", int, 128), ("--eval-episodes", int, 20), ("--evals", int, 3),
+          ("--best", int, 2))
+
+
+def add_budget(p: argparse.ArgumentParser) -> None:
+    """This table's budget and protocol flags, for a study whose runs pair with its runs (official_train.py)."""
+    for flag, kind, default in BUDGET:
+        p.add_argument(flag, type=kind, default=default)
+
+
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--steps", type=int, default=800)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--demos", type=int, default=10)
-    p.add_argument("--max-steps", type=int, default=200)
-    p.add_argument("--num-points", type=int, default=128)
-    p.add_argument("--eval-episodes", type=int, default=20)
-    p.add_argument("--evals", type=int, default=3)
-    p.add_argument("--best", type=int, default=2)
+    add_budget(p)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--tasks", nargs="*", default=list(TASKS))
     p.add_argument("--seeds", type=int, nargs="*", default=[0], help="each seed varies the demonstrations, training "

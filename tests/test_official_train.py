@@ -277,7 +277,7 @@ def test_official_train_quick_mode_runs_resumes_and_reports(tmp_path):
     assert sorted(runs) == sorted(f"reach/{k}/seed0" for k in ("official-cdp3", "official-dp3", "ours-cdp3", "ours-dp3"))
     assert all(len(r["evals"]) == 2 and r["final"] == r["evals"][-1] for r in runs.values())
     table = (results / "official_train_quick.md").read_text()
-    assert "| reach | final | 1 |" in table and "| reach | top 1 | 1 |" in table and "39 / 24" in table
+    assert "| reach | final | 1 / 1 / 1 / 1 |" in table and "| reach | top 1 | 1 / 1 / 1 / 1 |" in table and "39 / 24" in table
     assert (results / "official_train_quick.png").stat().st_size > 1000
     again = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=300)  # all recorded: nothing reruns
     assert again.returncode == 0 and "seed0 evals" not in again.stdout
