@@ -40,7 +40,9 @@ from _common import RESULTS, header, save_fig, set_threads, write
 from _official import OfficialActor, OfficialTrainer, load_official, official_settings
 from _study import T95, Partial, Record, paired, print_left, run_plan, std
 
-PAPER = {"bin-picking": (43, 38), "box-close": (54, 42), "disassemble": (83, 69), "reach": (39, 24)}  # CDP3, DP3
+PAPER = {"bin-picking": (43, 38), "box-close": (54, 42), "disassemble": (83, 69), "reach": (39, 24),  # CDP3, DP3
+         "lift-barrier": (40, 35), "place-food": (19, 13)}
+ROBOFACTORY = ("lift-barrier", "place-food")  # robofactory.py's tasks; the others are paper_table.py's (MetaWorld)
 KINDS = ("official-cdp3", "official-dp3", "ours-cdp3", "ours-dp3")
 LABEL = {"official-cdp3": "official CDP3", "official-dp3": "official DP3", "ours-cdp3": "our CDP3", "ours-dp3": "our DP3"}
 
@@ -57,18 +59,56 @@ def settings(kind: str, args) -> dict:
     return st
 
 
+def budget(task: str, args):
+    """The budget, protocol and model size of the runs of ours that ``task``'s runs pair with: the command's
+    flags (paper_table.py's) for MetaWorld, robofactory.py's table (``robofactory.BUDGET``: 20 demonstrations,
+    1500 steps, 2 checkpoints x 10 episodes of the task's length, width 64, 2 layers) for RoboFactory."""
+    if task not in ROBOFACTORY:
+        return args
+    import robofactory
+
+    b = argparse.Namespace(**vars(args))
+    rf = dict(robofactory.BUDGET)
+    if args.quick:
+        rf.update(steps=args.steps, demos=args.demos, evals=args.evals, episodes=args.eval_episodes,
+                  width=args.width, layers=args.layers)
+    b.steps, b.batch_size, b.lr, b.demos, b.evals, b.episodes, b.eval_envs, b.width, b.layers = (
+        rf[k] for k in ("steps", "batch_size", "lr", "demos", "evals", "episodes", "eval_envs", "width", "layers"))
+    b.eval_episodes, b.best, b.num_points = b.episodes, b.evals, robofactory.TABLE_POINTS  # its score: all checkpoints
+    b.max_steps = robofactory.episode_cap(task, b)
+    b.warmup = args.warmup if args.quick else min(200, b.steps // 10)  # robofactory.py's rule for its trainer
+    return b
+
+
 def demos(task: str, seed: int, args):
-    """paper_table.py's dataset of this task and seed (the same call, so the same episodes)."""
+    """The dataset of this task and seed that our runs trained on (the same call, so the same episodes):
+    paper_table.py's or robofactory.py's."""
+    if task in ROBOFACTORY:
+        import robofactory
+
+        return robofactory.dataset(task, "point_cloud", args.num_points, seed, args)
     import paper_table
 
     return paper_table.dataset(args.work / "data", task, "point_cloud", args, seed)
 
 
+def evaluate_on(task: str, actor, seed: int, ds, args) -> dict:
+    """Our evaluation of ``actor`` on the seed's episodes, as the paired runs of ours were evaluated."""
+    if task in ROBOFACTORY:
+        import robofactory
+
+        r = robofactory._evaluate(actor, task, "point_cloud", args.num_points, seed, args)
+        return {"success_rate": r["success"], "successes": r["successes"]}
+    from cdp.evaluate import evaluate
+
+    return evaluate(actor, f"metaworld/{task}", "point_cloud", episodes=args.eval_episodes, max_steps=args.max_steps,
+                    seed=100_000 + 1000 * seed, env_kwargs=ds.meta.get("env_kwargs", {}))
+
+
 def run_official(task: str, kind: str, seed: int, off, args) -> dict:
     """Train one official policy to ``args.steps``, evaluating its EMA at ``args.evals`` evenly spaced steps;
     resumes from its last evaluation (the checkpoint written there)."""
-    from cdp.evaluate import evaluate
-
+    args = budget(task, args)
     ds = demos(task, seed, args)
     name = f"{task}-{kind}-seed{seed}"
     part = Partial(args.work / "partial" / f"{name}.json")
@@ -84,8 +124,7 @@ def run_official(task: str, kind: str, seed: int, off, args) -> dict:
     for k in range(len(evals), args.evals):
         trainer.fit(at[k] - trainer.step)
         trainer.save(ckpt)
-        r = evaluate(OfficialActor(trainer.ema_model), f"metaworld/{task}", "point_cloud", episodes=args.eval_episodes,
-                     max_steps=args.max_steps, seed=100_000 + 1000 * seed, env_kwargs=ds.meta.get("env_kwargs", {}))
+        r = evaluate_on(task, OfficialActor(trainer.ema_model), seed, ds, args)
         evals.append(r["success_rate"])
         part.data.setdefault("successes", []).append(r["successes"])
         part.keep()
@@ -98,10 +137,12 @@ def run_official(task: str, kind: str, seed: int, off, args) -> dict:
 
 
 def run_ours(task: str, kind: str, seed: int, args) -> dict:
-    """Ours from paper_table.py's record where it is there, else trained here with paper_table.run_one."""
+    """Ours from paper_table.py's (or robofactory.py's) record where it is there, else trained here as they are."""
+    policy = "cdp" if kind == "ours-cdp3" else "dp"
+    if task in ROBOFACTORY:
+        return _run_ours_robofactory(task, kind, policy, seed, budget(task, args))
     import paper_table
 
-    policy = "cdp" if kind == "ours-cdp3" else "dp"
     recorded = Record(RESULTS / f"{args.ours}_runs.json").read().get(paper_table.run_key(task, "point_cloud", policy, seed))
     r = recorded or paper_table.run_one(task, "point_cloud", policy, demos(task, seed, args), args, args.work, seed)
     evals = list(r["evals"])
@@ -110,25 +151,53 @@ def run_ours(task: str, kind: str, seed: int, args) -> dict:
             "score": r["score"], "seconds": r.get("seconds"), "from": f"{args.ours}_runs.json" if recorded else "here"}
 
 
+def _run_ours_robofactory(task, kind, policy, seed, b) -> dict:
+    import robofactory
+
+    source = f"{b.ours}_runs.json" if b.quick else "robofactory_runs.json"
+    key = robofactory._planned_key("table", task, "point_cloud", b.num_points, policy, seed, {}, b)
+    recorded = Record(RESULTS / source, rekey=robofactory._key).read().get(key)
+    r = recorded or robofactory.train_and_evaluate("table", task, "point_cloud", b.num_points, policy, seed, b)
+    evals = [e["success"] for e in r["evals"]]
+    return {"task": task, "kind": kind, "seed": seed, "evals": evals,
+            "steps_at": [b.steps * k // len(evals) for k in range(1, len(evals) + 1)], "final": evals[-1],
+            "score": r["score"], "seconds": r.get("train_seconds"), "from": source if recorded else "here"}
+
+
 def report(runs: dict, args, name: str):
     def scores(task, kind, metric):
         return {r["seed"]: r[metric] for k, r in runs.items() if r["task"] == task and r["kind"] == kind}
 
-    lines = [f"# The official CDP3 and DP3 beside ours (MetaWorld, point clouds, CPU scale)\n", header(),
-             f"- budget (all four): {args.demos} expert demonstrations per task and seed, {args.steps} gradient steps at "
-             f"batch {args.batch_size}, {args.num_points}-point clouds + the 4-d robot state; ours: width 128, 4 layers, "
-             "history 20, chunk 4, 8 + 4 targets (paper_table.py); the official: width "
-             f"{args.width}, {args.layers} layers (CDP3), U-Net down_dims {tuple(args.down_dims)} (DP3), "
-             f"{args.obs_steps} observation frames and action history, {args.action_steps} actions a chunk, CDP3 with "
-             f"{args.cdp3_levels} noise levels (train = inference, its sampler's rule); peak LR {args.lr}, "
-             f"{args.warmup} warmup steps, cosine, EMA (power 0.75)",
-             f"- protocol: {args.eval_episodes} episodes at {args.evals} checkpoints; **final** = the last checkpoint, "
-             f"**top {args.best}** = the mean of the best {args.best} (the paper: the top 5 of evaluations every 200 of "
-             "3000 epochs); seeds paired (a seed's four runs share demonstrations and evaluation episodes); "
-             "success in %, mean ± std over seeds",
-             f"- record: [{name}_runs.json]({name}_runs.json); the same command resumes, `--report-only` rewrites this\n",
-             "| task | metric | seeds (each column) | official CDP3 | official DP3 | our CDP3 | our DP3 | paper CDP3 / DP3 |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [f"# The official CDP3 and DP3 beside ours (point clouds, CPU scale)\n", header()]
+    if any(t not in ROBOFACTORY for t in args.tasks):
+        lines.append(
+            f"- MetaWorld budget (all four): {args.demos} expert demonstrations per task and seed, {args.steps} gradient "
+            f"steps at batch {args.batch_size}, {args.num_points}-point clouds + the 4-d robot state; ours: width 128, "
+            "4 layers, history 20, chunk 4, 8 + 4 targets (paper_table.py); the official: width "
+            f"{args.width}, {args.layers} layers (CDP3), U-Net down_dims {tuple(args.down_dims)} (DP3); peak LR "
+            f"{args.lr}, {args.warmup} warmup steps; protocol: {args.eval_episodes} episodes of {args.max_steps} steps "
+            f"at {args.evals} checkpoints")
+    rf = [t for t in args.tasks if t in ROBOFACTORY]
+    if rf:
+        b = budget(rf[0], args)
+        lines.append(
+            f"- RoboFactory budget (all four): {b.demos} expert demonstrations per task and seed, {b.steps} gradient "
+            f"steps at batch {b.batch_size}, {b.num_points}-point clouds + the arms' joint positions; ours: "
+            f"width {b.width}, {b.layers} layers, history 20, chunk 4, 8 + 4 targets, history noise 1/2 "
+            f"(robofactory.py's table); the official: width {b.width}, {b.layers} layers (CDP3), U-Net down_dims "
+            f"{tuple(args.down_dims)} (DP3); peak LR {b.lr}, {b.warmup} warmup steps; protocol: {b.eval_episodes} "
+            f"episodes of the task's length ({', '.join(f'{t} {budget(t, args).max_steps}' for t in rf)} steps) at "
+            f"{b.evals} checkpoints")
+    lines += [
+        f"- the official models (all tasks): {args.obs_steps} observation frames and action history, "
+        f"{args.action_steps} actions a chunk, CDP3 with {args.cdp3_levels} noise levels (train = inference, its "
+        "sampler's rule), cosine LR, EMA (power 0.75)",
+        "- **final** = the last checkpoint's success; **top k** = the mean of the best k checkpoints (the paper: the "
+        "top 5 of evaluations every 200 of 3000 epochs); seeds paired (a seed's four runs share demonstrations and "
+        "evaluation episodes); success in %, mean ± std over seeds",
+        f"- record: [{name}_runs.json]({name}_runs.json); the same command resumes, `--report-only` rewrites this\n",
+        "| task | metric | seeds (each column) | official CDP3 | official DP3 | our CDP3 | our DP3 | paper CDP3 / DP3 |",
+        "|---|---|---|---|---|---|---|---|"]
 
     def cell(xs):
         v = [100 * x for x in xs.values()]
@@ -138,7 +207,7 @@ def report(runs: dict, args, name: str):
         for metric in ("final", "score"):
             cols = [scores(task, kind, metric) for kind in KINDS]
             seeds = " / ".join(str(len(c)) for c in cols)  # each method's own, in the columns' order
-            label = "final" if metric == "final" else f"top {args.best}"
+            label = "final" if metric == "final" else f"top {budget(task, args).best}"
             paper = "{} / {}".format(*PAPER[task]) if task in PAPER else "-"
             lines.append(f"| {task} | {label} | {seeds} | " + " | ".join(cell(c) for c in cols) + f" | {paper} |")
     lines += ["\n## Paired differences (points, ± standard error over seeds; Student's t at 95 %)\n",
@@ -155,7 +224,8 @@ def report(runs: dict, args, name: str):
                 m, se, both, ahead, verdict = p
                 # The smallest true difference this many seeds would find at 95 % (two-sided, power 80 %: t + 0.84).
                 mdd = (T95.get(len(both) - 1, 1.96) + 0.84) * se
-                lines.append(f"| {task} | {'final' if metric == 'final' else f'top {args.best}'} | {LABEL[a]} - {LABEL[b]} | "
+                label = "final" if metric == "final" else f"top {budget(task, args).best}"
+                lines.append(f"| {task} | {label} | {LABEL[a]} - {LABEL[b]} | "
                              f"{m:+.1f} ± {se:.1f} | {len(both)} | {verdict} ({LABEL[a]} ahead in {ahead}) | "
                              f"{mdd:.0f} |")
     lines += ["", *DIFFERENCES]
@@ -207,14 +277,17 @@ def _plot(runs, args, name) -> str:
         ax.set_title(f"{task} (point clouds)")
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("success (%)")
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     return save_fig(fig, name)
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--official", type=Path, required=True, help="the folder holding the official diffusion_policy")
-    p.add_argument("--tasks", nargs="*", default=["disassemble", "bin-picking"])
+    p.add_argument("--tasks", nargs="*", default=None, choices=sorted(PAPER),
+                   help="MetaWorld tasks pair with paper_table.py's runs, lift-barrier / place-food with "
+                        "robofactory.py's table (its budget: robofactory.BUDGET); default: disassemble bin-picking")
     p.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     import paper_table
 
@@ -238,10 +311,11 @@ def main():
     name = args.name
     if args.quick:
         args.steps, args.demos, args.max_steps, args.eval_episodes, args.evals, args.best = 4, 1, 60, 2, 2, 1
-        args.tasks, args.seeds, args.num_points, args.obs_steps, args.action_steps = ["reach"], [0], 32, 2, 2
+        args.tasks, args.seeds, args.num_points, args.obs_steps, args.action_steps = args.tasks or ["reach"], [0], 32, 2, 2
         args.width, args.layers, args.down_dims, args.cdp3_levels, args.warmup = 32, 1, [16, 32, 64], 4, 2
         args.work, args.ours, name = args.work.parent / "official_train_quick", "official_train_quick_ours", \
             "official_train_quick"
+    args.tasks = args.tasks or ["disassemble", "bin-picking"]
     args.threads = set_threads(args.threads)
     record = Record(RESULTS / f"{name}_runs.json")
     runs = record.read()

@@ -73,6 +73,10 @@ ABLATIONS = {  # the paper's ablation tables on Lift Barrier (CDP3), success in 
 }
 
 
+# The table's budget, protocol and model size (the defaults of its flags): official_train.py pairs its
+# RoboFactory runs with the runs made at these.
+BUDGET = dict(steps=1500, batch_size=32, lr=1e-3, demos=20, evals=2, episodes=10, eval_envs=1, width=64, layers=2)
+
 # Table 1's CDP3 settings that a study may change: a change to the value already here is no change.
 BASE = dict(history=20, n_valid=8, n_redundant=4, chunk=4, history_noise=0.5)
 
@@ -163,7 +167,8 @@ def _evaluate(policy, task, obs, points, seed, args, **degrade):
     r = evaluate(policy, f"robofactory/{task}", obs, episodes=args.episodes, max_steps=episode_cap(task, args),
                  seed=100_000 + 1000 * seed,
                  n_envs=args.eval_envs, env_kwargs=kw, **degrade)
-    return {"success": r["success_rate"], "episodes": r["episodes"], "seconds": round(time.time() - t0, 1)}
+    return {"success": r["success_rate"], "episodes": r["episodes"], "seconds": round(time.time() - t0, 1),
+            "successes": r["successes"]}
 
 
 def run_folder(study, task, obs, points, kind, seed, args, changes=None) -> Path:
@@ -443,19 +448,19 @@ def main():
     p.add_argument("--seeds", type=int, nargs="*", default=None,
                    help="default: 0 1 2 (table, degraded), 0 (ablations: one seed, as the issue allows)")
     p.add_argument("--tasks", nargs="*", default=list(TASKS), choices=TASKS)
-    p.add_argument("--steps", type=int, default=1500)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--demos", type=int, default=20)
-    p.add_argument("--evals", type=int, default=2)
-    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--steps", type=int, default=BUDGET["steps"])
+    p.add_argument("--batch-size", type=int, default=BUDGET["batch_size"])
+    p.add_argument("--lr", type=float, default=BUDGET["lr"])
+    p.add_argument("--demos", type=int, default=BUDGET["demos"])
+    p.add_argument("--evals", type=int, default=BUDGET["evals"])
+    p.add_argument("--episodes", type=int, default=BUDGET["episodes"])
     p.add_argument("--obs", nargs="*", default=["point_cloud", "pixels"], choices=("point_cloud", "pixels"),
                    help="Table 1's observation types to run (both by default)")
     # One env: rendering bounds evaluation on 2 cores, and a ParallelEnv of 2 gave 11.8 env steps/s
     # against one env's 14.9.
-    p.add_argument("--eval-envs", type=int, default=1)
-    p.add_argument("--width", type=int, default=64)
-    p.add_argument("--layers", type=int, default=2)
+    p.add_argument("--eval-envs", type=int, default=BUDGET["eval_envs"])
+    p.add_argument("--width", type=int, default=BUDGET["width"])
+    p.add_argument("--layers", type=int, default=BUDGET["layers"])
     p.add_argument("--work", type=Path, default=Path("outputs/robofactory"))
     p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
     p.add_argument("--settings", nargs="*", default=None,

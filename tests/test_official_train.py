@@ -98,6 +98,19 @@ def test_eval_every_without_evaluation_episodes_is_refused(reach_data, tmp_path,
     assert "--eval-every must be at least 1" in capsys.readouterr().err
 
 
+def test_a_flag_and_set_giving_one_setting_two_values_is_refused(reach_data, tmp_path, capsys):
+    for flag, value, pair in (("--eval-every", "2", "eval_every=3"), ("--steps", "4", "steps=5")):
+        out = tmp_path / flag.strip("-")
+        assert cli(["train", "--data", str(reach_data), "--out", str(out), flag, value, "--eval-episodes", "1",
+                    "--quiet", "--set", *TINY, pair]) == 2
+        key = pair.split("=")[0]
+        assert f"{flag} {value} and --set {pair} ask for two values of {key}" in capsys.readouterr().err
+        assert not out.exists()  # refused before anything was written
+    # the same value twice is one request, not a conflict
+    assert cli(["train", "--data", str(reach_data), "--out", str(tmp_path / "same"), "--steps", "2", "--eval-episodes",
+                "0", "--quiet", "--set", *TINY, "steps=2"]) == 0
+
+
 # -- evaluate() runs any TorchRL actor ---------------------------------------------------------------------
 class ReplayFirstFrame(TensorDictModuleBase):
     """An actor that is no CDP policy: the action is a fixed function of the oldest stacked frame's state."""
@@ -122,6 +135,8 @@ def test_evaluate_runs_an_actor_that_is_not_a_cdp_policy_on_the_frames_it_asks_f
     assert again["mean_return"] == out["mean_return"]  # a deterministic actor, one seed: one evaluation
     with pytest.raises(ValueError, match="ReplayFirstFrame is not a CausalDiffusionPolicy.*obs_frames"):
         evaluate(ReplayFirstFrame(obs_frames=0), "metaworld/reach", "state", episodes=1, max_steps=5)
+    with pytest.raises(ValueError, match="use_cache=False is for a CausalDiffusionPolicy.*ReplayFirstFrame runs as it is"):
+        evaluate(ReplayFirstFrame(obs_frames=3), "metaworld/reach", "state", episodes=1, max_steps=5, use_cache=False)
 
 
 # -- the official batch format -----------------------------------------------------------------------------
@@ -281,3 +296,27 @@ def test_official_train_quick_mode_runs_resumes_and_reports(tmp_path):
     assert (results / "official_train_quick.png").stat().st_size > 1000
     again = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=300)  # all recorded: nothing reruns
     assert again.returncode == 0 and "seed0 evals" not in again.stdout
+
+
+@needs_official
+def test_official_train_quick_mode_pairs_lift_barrier_with_robofactory_runs(tmp_path):
+    """A RoboFactory task takes robofactory.py's dataset, evaluation and budget (all checkpoints in its score),
+    the official models its two-arm state and actions."""
+    results = BENCH / "results"
+    for f in results.glob("official_train_quick*"):
+        f.unlink()
+    cmd = [sys.executable, "official_train.py", "--official", OFFICIAL, "--quick", "--tasks", "lift-barrier",
+           "--work", str(tmp_path / "work")]
+    proc = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = json.loads((results / "official_train_quick_runs.json").read_text())
+    assert sorted(runs) == sorted(f"lift-barrier/{k}/seed0" for k in
+                                  ("official-cdp3", "official-dp3", "ours-cdp3", "ours-dp3"))
+    assert all(len(r["evals"]) == 2 for r in runs.values())
+    assert runs["lift-barrier/ours-dp3/seed0"]["from"] == "here"  # the quick record of ours is empty
+    data = tmp_path / "official_train_quick" / "data"  # --quick's own work folder, beside the given one
+    ds = DemoDataset.load(next(data.glob("lift-barrier-point_cloud-128-*-seed0")))
+    assert ds.frames.get("point_cloud").shape[1:] == (128, 3) and ds.frames.get("action").shape[-1] == 16
+    table = (results / "official_train_quick.md").read_text()
+    assert "| lift-barrier | top 2 | 1 / 1 / 1 / 1 |" in table and "40 / 35" in table
+    assert "RoboFactory budget" in table and "MetaWorld budget" not in table

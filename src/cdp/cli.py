@@ -477,6 +477,11 @@ def cmd_train(args, extra_eval=None):
             raise CLIError(str(err)) from None
     model, train = dict(preset["model"]), dict(preset["train"])
     given = _overrides(args.set, model, train)
+    for flag, key, value in (("--steps", "steps", args.steps), ("--eval-every", "eval_every", getattr(args, "eval_every", None)),
+                             ("--device", "device", args.device)):
+        # a flag and --set naming one setting twice: neither silently wins
+        if value is not None and key in given and train.get(key) != value:
+            raise CLIError(f"{flag} {value} and --set {key}={train.get(key)} ask for two values of {key}: give one")
     if getattr(args, "config", None) is not None:
         # A file's settings are asked for as much as --set's: a resume compares them with the checkpoint
         # (an edited lr is refused, an edited steps applied), never drops them.

@@ -112,6 +112,10 @@ def evaluate(policy, env_name: str, obs: str = "state", episodes: int = 20, max_
     if isinstance(obs_frames, bool) or not isinstance(obs_frames, int) or obs_frames < 1:
         raise ValueError(f"evaluate: {type(policy).__name__} is not a CausalDiffusionPolicy, so it must say the frames "
                          f"it reads on each observation as a positive int `obs_frames` (got {obs_frames!r})")
+    if use_cache is not None and not ours:
+        # the K/V cache is CDPActor's; another actor keeps (or not) its own, so the flag would be silently dropped
+        raise ValueError(f"evaluate: use_cache={use_cache!r} is for a CausalDiffusionPolicy (its CDPActor's K/V cache); "
+                         f"{type(policy).__name__} runs as it is: leave use_cache at None")
 
     def make(i=0):
         temporal = tuple(temporal_degradation(n, str(v), seed=seed + 1000 * i + j)
