@@ -1,6 +1,6 @@
 """The official CDP3 and DP3 trained beside ours: the same demonstrations, budget, evaluation episodes and seeds.
 
-    python benchmarks/official_train.py --official PATH [--tasks disassemble bin-picking] [--seeds 0 1 2]
+    python benchmarks/official_train.py --official PATH [--tasks disassemble bin-picking lift-barrier] [--seeds 0 1 2]
         [--steps 800] [--batch-size 32] [--quick] [--report-only] [--dry-run]
 
 ``PATH`` is a folder of the official code (GaavaMa/Causal-Diffusion-Policy: the folder that holds its
@@ -22,6 +22,12 @@ official CDP3 samples with 10 noise levels (its TEDi sampler steps each position
 so its inference steps equal its training steps: its 100 cost 100 transformer passes a chunk, 22 s an episode
 here). Peak LR 1e-3 with 80 warmup steps for all four (the official 1e-4 with 1000 / 500 warmup steps would
 not finish warming up in 800 steps).
+
+A RoboFactory task (``lift-barrier``, ``place-food``) pairs with ``robofactory.py``'s Table 1 runs instead:
+its datasets (20 demonstrations of the task's length, 128-point clouds + the arms' joint positions), its
+budget and protocol (``robofactory.BUDGET``: 1500 steps at batch 32, 2 checkpoints x 10 episodes in one env,
+width 64 and 2 layers for ours and the official CDP3; its score, the mean of both checkpoints, is the
+"top 2"), whatever the MetaWorld flags say; ours are read from ``results/robofactory_runs.json``.
 
 Each finished run goes into ``results/official_train_runs.json`` at once and its evaluations into the work
 folder as they end, with a checkpoint at each, so a stopped command continues where it stopped.
