@@ -233,7 +233,7 @@ def report(runs: dict, args, name: str):
                 label = "final" if metric == "final" else f"top {budget(task, args).best}"
                 lines.append(f"| {task} | {label} | {LABEL[a]} - {LABEL[b]} | "
                              f"{m:+.1f} ± {se:.1f} | {len(both)} | {verdict} ({LABEL[a]} ahead in {ahead}) | "
-                             f"{mdd:.0f} |")
+                             f"{f'{mdd:.0f}' if se else '-'} |")
     lines += ["", *DIFFERENCES]
     write(name, "\n".join(lines) + "\n" + _plot(runs, args, name))
 
