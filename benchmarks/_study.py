@@ -169,19 +169,14 @@ def binomial_se(p: float, n: int) -> float:
 def paired(a: dict, b: dict, names=("CDP", "DP")):
     """``a`` minus ``b`` in points over the seeds both have (``seed -> success`` in [0, 1]): ``(mean, standard
     error, seeds, seeds a is ahead in, verdict)``, or None under two seeds. A seed gives both methods the same
-    demonstrations and evaluation episodes, so the difference is paired; it survives beyond Student's t at 95 %.
-    Seeds that all differ by the same amount (two seeds often do, at 20 episodes) measure no spread: untested."""
+    demonstrations and evaluation episodes, so the difference is paired; it survives beyond Student's t at 95 %."""
     both = sorted(set(a) & set(b))
     if len(both) < 2:
         return None
     d = [100 * (a[s] - b[s]) for s in both]
     m, se = statistics.mean(d), std(d) / len(d) ** 0.5
     t = T95.get(len(d) - 1, 1.96)
-    se = 0.0 if se < 1e-6 else se  # float rounding of equal differences
-    if se == 0:  # every seed differs by the same amount: no spread measured, so nothing to test the mean against
-        verdict = "untested (no spread between seeds)"
-    else:
-        verdict = f"{names[0]} ahead" if m > t * se else f"{names[1]} ahead" if m < -t * se else "within the spread"
+    verdict = f"{names[0]} ahead" if m > t * se else f"{names[1]} ahead" if m < -t * se else "within the spread"
     return m, se, both, sum(x > 0 for x in d), verdict
 
 

@@ -228,6 +228,8 @@ def report(runs: dict, args, name: str):
                 if p is None:
                     continue
                 m, se, both, ahead, verdict = p
+                if se < 1e-6:  # every seed differs by the same amount: t is undefined, say so beside the verdict
+                    se, verdict = 0.0, f"{verdict}, every seed by the same amount"
                 # The smallest true difference this many seeds would find at 95 % (two-sided, power 80 %: t + 0.84).
                 mdd = (T95.get(len(both) - 1, 1.96) + 0.84) * se
                 label = "final" if metric == "final" else f"top {budget(task, args).best}"

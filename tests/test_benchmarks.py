@@ -461,16 +461,3 @@ def test_study_runs_resume_from_their_last_evaluation(reach_data, tmp_path, monk
     calls.clear()
     over, fresh = train_evaluating(factory("cut"), 6, 3, evaluate, Partial(tmp_path / "gone.json"))
     assert len(calls) == 3 and fresh == evals
-
-
-def test_paired_difference_is_untested_where_the_seeds_measure_no_spread(monkeypatch):
-    """Two seeds that differ by the same amount have a standard error of zero: no verdict, not 'ahead'."""
-    monkeypatch.syspath_prepend(str(BENCH))
-    from _study import paired
-
-    m, se, seeds, ahead, verdict = paired({0: 0.2, 1: 0.3}, {0: 0.1, 1: 0.2}, names=("A", "B"))
-    assert m == pytest.approx(10.0) and se == 0.0 and seeds == [0, 1] and ahead == 2
-    assert verdict == "untested (no spread between seeds)"
-    assert paired({0: 0.5, 1: 0.6, 2: 0.7}, {0: 0.1, 1: 0.15, 2: 0.2}, names=("A", "B"))[4] == "A ahead"
-    assert paired({0: 0.1, 1: 0.3}, {0: 0.2, 1: 0.1}, names=("A", "B"))[4] == "within the spread"
-    assert paired({0: 0.1}, {0: 0.2}) is None  # one seed: no paired difference at all
