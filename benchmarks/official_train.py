@@ -333,6 +333,12 @@ def main():
     if args.dry_run:
         todo = [q for q in plan if run_key(*q) not in runs]
         return print_left("official_train", len(todo), len(plan), 0.2 * len(todo))
+    # A run is keyed by task, kind and seed only: a record made at another budget must not stand in for this one.
+    for task, kind, seed in plan:
+        r = runs.get(run_key(task, kind, seed))
+        if r and r["steps_at"][-1] != budget(task, args).steps:
+            raise SystemExit(f"official_train: results/{name}_runs.json holds {run_key(task, kind, seed)} trained to "
+                             f"{r['steps_at'][-1]} steps, not {budget(task, args).steps}: give this budget its own --name")
     off = load_official(args.official)
 
     def run(q):

@@ -461,3 +461,22 @@ def test_study_runs_resume_from_their_last_evaluation(reach_data, tmp_path, monk
     calls.clear()
     over, fresh = train_evaluating(factory("cut"), 6, 3, evaluate, Partial(tmp_path / "gone.json"))
     assert len(calls) == 3 and fresh == evals
+
+
+def test_official_train_refuses_a_record_made_at_another_budget():
+    """official_train keys a run by task, kind and seed: a record of 800-step runs must not be reused at --steps 1600."""
+    import json
+
+    record = BENCH / "results" / "zz_budget_check_runs.json"
+    record.write_text(json.dumps({"disassemble/ours-dp3/seed0": {"task": "disassemble", "kind": "ours-dp3", "seed": 0,
+                                                                   "evals": [0.1], "steps_at": [800], "final": 0.1,
+                                                                   "score": 0.1}}))
+    try:
+        proc = subprocess.run([sys.executable, "official_train.py", "--official", "/nonexistent", "--tasks", "disassemble",
+                               "--seeds", "0", "--kinds", "ours-dp3", "--steps", "1600", "--name", "zz_budget_check"],
+                              cwd=BENCH, capture_output=True, text=True, timeout=300)
+        assert proc.returncode != 0
+        assert "disassemble/ours-dp3/seed0 trained to 800 steps, not 1600: give this budget its own --name" in proc.stderr
+    finally:
+        for f in (BENCH / "results").glob("zz_budget_check*"):
+            f.unlink()
