@@ -1,7 +1,7 @@
 """The official CDP3 and DP3 trained beside ours: the same demonstrations, budget, evaluation episodes and seeds.
 
     python benchmarks/official_train.py --official PATH [--tasks disassemble bin-picking lift-barrier] [--seeds 0 1 2]
-        [--steps 800] [--batch-size 32] [--quick] [--report-only] [--dry-run]
+        [--steps 800] [--batch-size 32] [--evals 3] [--name official_train] [--quick] [--report-only] [--dry-run]
 
 ``PATH`` is a folder of the official code (GaavaMa/Causal-Diffusion-Policy: the folder that holds its
 ``diffusion_policy`` package). Nothing of it is copied here (``_official.py`` imports it, shims its old pins,
@@ -31,6 +31,10 @@ width 64 and 2 layers for ours and the official CDP3; its score, the mean of bot
 
 Each finished run goes into ``results/official_train_runs.json`` at once and its evaluations into the work
 folder as they end, with a checkpoint at each, so a stopped command continues where it stopped.
+Another budget is another study: give it its own ``--name`` (its record, and its work folder
+``outputs/<name>``) and ``--ours NAME``, since ``paper_table_runs.json`` holds ours at paper_table.py's
+budget only; ours are then trained here, as paper_table.py trains them. The long run toward the paper's
+budget: ``--tasks disassemble --seeds 0 --steps 4000 --evals 5 --name official_long --ours official_long``.
 Writes ``results/official_train.md`` and ``official_train.png`` (success against steps, all four).
 """
 from __future__ import annotations
@@ -140,6 +144,16 @@ def run_official(task: str, kind: str, seed: int, off, args) -> dict:
             "seconds": round(time.time() - t0), "train_seconds": round(trainer.train_seconds),
             "final_loss": statistics.mean(trainer.losses[-50:]),
             "params": sum(p.numel() for p in trainer.model.parameters())}
+
+
+def ours_budget_differs(args) -> str:
+    """The flags where this study's MetaWorld budget departs from the one ``paper_table_runs.json`` was made at
+    (paper_table.py's defaults), as ``--steps 4000 (800)``; empty where it does not. Its records hold no budget."""
+    import paper_table
+
+    return ", ".join(f"{flag} {getattr(args, flag[2:].replace('-', '_'))} ({default})"
+                     for flag, _, default in paper_table.BUDGET
+                     if getattr(args, flag[2:].replace("-", "_")) != default)
 
 
 def run_ours(task: str, kind: str, seed: int, args) -> dict:
@@ -310,13 +324,15 @@ def main():
     p.add_argument("--kinds", nargs="*", default=list(KINDS), choices=KINDS)
     p.add_argument("--ours", default="paper_table", help="the record of our runs: results/<ours>_runs.json")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--work", type=Path, default=Path("outputs/official_train"))
-    p.add_argument("--name", default="official_train")
+    p.add_argument("--name", default="official_train", help="results/<name>.md and <name>_runs.json: another budget, "
+                   "another name")
+    p.add_argument("--work", type=Path, default=None, help="checkpoints, partial runs, datasets (default: outputs/<name>)")
     p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
     p.add_argument("--report-only", action="store_true")
     p.add_argument("--dry-run", action="store_true")
     args = p.parse_args()
     name = args.name
+    args.work = args.work or Path("outputs") / name  # another budget never resumes this one's checkpoints
     if args.quick:
         args.steps, args.demos, args.max_steps, args.eval_episodes, args.evals, args.best = 4, 1, 60, 2, 2, 1
         args.tasks, args.seeds, args.num_points, args.obs_steps, args.action_steps = args.tasks or ["reach"], [0], 32, 2, 2
@@ -339,6 +355,12 @@ def main():
         if r and r["steps_at"][-1] != budget(task, args).steps:
             raise SystemExit(f"official_train: results/{name}_runs.json holds {run_key(task, kind, seed)} trained to "
                              f"{r['steps_at'][-1]} steps, not {budget(task, args).steps}: give this budget its own --name")
+    # paper_table_runs.json holds no budget: ours from it pair only with paper_table.py's own.
+    if args.ours == "paper_table" and ours_budget_differs(args) and any(
+            kind.startswith("ours") and task not in ROBOFACTORY for task, kind, _ in plan):
+        raise SystemExit(f"official_train: results/paper_table_runs.json holds ours at paper_table.py's budget, not "
+                         f"this one ({ours_budget_differs(args)}): pass --ours NAME, a record of ours at this budget "
+                         "(ours are trained here where it has none)")
     off = load_official(args.official)
 
     def run(q):

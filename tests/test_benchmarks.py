@@ -480,3 +480,19 @@ def test_official_train_refuses_a_record_made_at_another_budget():
     finally:
         for f in (BENCH / "results").glob("zz_budget_check*"):
             f.unlink()
+
+
+def test_official_train_pairs_ours_from_paper_table_only_at_its_budget():
+    """paper_table_runs.json's runs of ours hold no budget: at --steps 1600 official_train must train ours anew
+    (``--ours NAME``), not pair the 800-step ones with 1600-step official runs."""
+    proc = subprocess.run([sys.executable, "official_train.py", "--official", "/nonexistent", "--tasks", "disassemble",
+                           "--seeds", "0", "--kinds", "ours-cdp3", "--steps", "1600", "--name", "zz_ours_budget"],
+                          cwd=BENCH, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "holds ours at paper_table.py's budget, not this one (--steps 1600 (800)): pass --ours NAME" in proc.stderr
+    # The official kinds alone need none of ours: that plan passes this check (and stops at the missing code).
+    proc = subprocess.run([sys.executable, "official_train.py", "--official", "/nonexistent", "--tasks", "disassemble",
+                           "--seeds", "0", "--kinds", "official-dp3", "--steps", "1600", "--name", "zz_ours_budget"],
+                          cwd=BENCH, capture_output=True, text=True, timeout=300)
+    assert "paper_table.py's budget" not in proc.stderr and "/nonexistent" in proc.stderr
+    assert not list((BENCH / "results").glob("zz_ours_budget*.md"))
