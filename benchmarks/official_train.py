@@ -34,7 +34,7 @@ folder as they end, with a checkpoint at each, so a stopped command continues wh
 Another budget is another study: give it its own ``--name`` (its record, and its work folder
 ``outputs/<name>``) and ``--ours NAME``, since ``paper_table_runs.json`` holds ours at paper_table.py's
 budget only; ours are then trained here, as paper_table.py trains them. The long run toward the paper's
-budget: ``--tasks disassemble --seeds 0 --steps 4000 --evals 5 --name official_long --ours official_long``.
+budget: ``--tasks disassemble --seeds 0 --steps 4000 --evals 5 --name official_long --ours official_long_ours``.
 Writes ``results/official_train.md`` and ``official_train.png`` (success against steps, all four).
 """
 from __future__ import annotations
@@ -212,6 +212,10 @@ def report(runs: dict, args, name: str):
         f"- the official models (all tasks): {args.obs_steps} observation frames and action history, "
         f"{args.action_steps} actions a chunk, CDP3 with {args.cdp3_levels} noise levels (train = inference, its "
         "sampler's rule), cosine LR, EMA (power 0.75)",
+        "- parameters of the official models (from the runs): " + "; ".join(
+            f"{task} " + ", ".join(f"{LABEL[kind].removeprefix('official ')} {p / 1e6:.2f} M" for kind, p in sorted(
+                {r["kind"]: r["params"] for r in runs.values() if r["task"] == task and "params" in r}.items()))
+            for task in args.tasks),
         "- **final** = the last checkpoint's success; **top k** = the mean of the best k checkpoints (the paper: the "
         "top 5 of evaluations every 200 of 3000 epochs); seeds paired (a seed's four runs share demonstrations and "
         "evaluation episodes); success in %, mean ± std over seeds",
