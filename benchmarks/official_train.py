@@ -20,7 +20,7 @@ official models condition on ``--obs-steps`` 8 frames (their ``n_obs_steps``: ac
 frames both; ours: 20 past actions, 2 frames) and act ``--action-steps`` 4 at a time (ours: chunk 4); the
 official CDP3 samples with 10 noise levels (its TEDi sampler steps each position one training level a call,
 so its inference steps equal its training steps: its 100 cost 100 transformer passes a chunk, 22 s an episode
-here). Peak LR 1e-3 with 80 warmup steps for all four (the official 1e-4 with 1000 / 500 warmup steps would
+here). Peak LR 1e-3 with min(200, steps / 10) warmup steps for all four (80 at 800) (the official 1e-4 with 1000 / 500 warmup steps would
 not finish warming up in 800 steps).
 
 A RoboFactory task (``lift-barrier``, ``place-food``) pairs with ``robofactory.py``'s Table 1 runs instead:
@@ -318,7 +318,8 @@ def main():
     import paper_table
 
     paper_table.add_budget(p)  # the budget and protocol of the runs of ours this study pairs with
-    p.add_argument("--warmup", type=int, default=80)
+    p.add_argument("--warmup", type=int, default=None,
+                   help="the official models' warmup steps (default: min(200, steps / 10), paper_table.py's rule for ours)")
     p.add_argument("--obs-steps", type=int, default=8, help="the official n_obs_steps (history and frames)")
     p.add_argument("--action-steps", type=int, default=4, help="the official n_action_steps")
     p.add_argument("--width", type=int, default=128)
@@ -344,6 +345,8 @@ def main():
         args.work, args.ours, name = args.work.parent / "official_train_quick", "official_train_quick_ours", \
             "official_train_quick"
     args.tasks = args.tasks or ["disassemble", "bin-picking"]
+    if args.warmup is None:  # the rule paper_table.run_one gives ours, so that any --steps keeps all four alike
+        args.warmup = min(200, args.steps // 10)
     args.threads = set_threads(args.threads)
     record = Record(RESULTS / f"{name}_runs.json")
     runs = record.read()
