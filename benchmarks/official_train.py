@@ -358,10 +358,12 @@ def main():
         return print_left("official_train", len(todo), len(plan), 0.2 * len(todo))
     # A run is keyed by task, kind and seed only: a record made at another budget must not stand in for this one.
     for task, kind, seed in plan:
-        r = runs.get(run_key(task, kind, seed))
-        if r and r["steps_at"][-1] != budget(task, args).steps:
+        r, b = runs.get(run_key(task, kind, seed)), budget(task, args)
+        at = [b.steps * k // b.evals for k in range(1, b.evals + 1)]  # --steps and --evals both show here
+        if r and r["steps_at"] != at:
             raise SystemExit(f"official_train: results/{name}_runs.json holds {run_key(task, kind, seed)} trained to "
-                             f"{r['steps_at'][-1]} steps, not {budget(task, args).steps}: give this budget its own --name")
+                             f"{r['steps_at'][-1]} steps, evaluated at {r['steps_at']}, not {at}: give this budget "
+                             "its own --name")
     # paper_table_runs.json holds no budget: ours from it pair only with paper_table.py's own.
     if args.ours == "paper_table" and ours_budget_differs(args) and any(
             kind.startswith("ours") and task not in ROBOFACTORY for task, kind, _ in plan):

@@ -469,14 +469,20 @@ def test_official_train_refuses_a_record_made_at_another_budget():
 
     record = BENCH / "results" / "zz_budget_check_runs.json"
     record.write_text(json.dumps({"disassemble/ours-dp3/seed0": {"task": "disassemble", "kind": "ours-dp3", "seed": 0,
-                                                                   "evals": [0.1], "steps_at": [800], "final": 0.1,
+                                                                   "evals": [0.1] * 3, "steps_at": [266, 533, 800], "final": 0.1,
                                                                    "score": 0.1}}))
     try:
         proc = subprocess.run([sys.executable, "official_train.py", "--official", "/nonexistent", "--tasks", "disassemble",
                                "--seeds", "0", "--kinds", "ours-dp3", "--steps", "1600", "--name", "zz_budget_check"],
                               cwd=BENCH, capture_output=True, text=True, timeout=300)
         assert proc.returncode != 0
-        assert "disassemble/ours-dp3/seed0 trained to 800 steps, not 1600: give this budget its own --name" in proc.stderr
+        assert "disassemble/ours-dp3/seed0 trained to 800 steps, evaluated at [266, 533, 800], not [533, 1066, 1600]" in proc.stderr
+        assert "give this budget its own --name" in proc.stderr
+        # The same steps evaluated at other checkpoints are another protocol too.
+        proc = subprocess.run([sys.executable, "official_train.py", "--official", "/nonexistent", "--tasks", "disassemble",
+                               "--seeds", "0", "--kinds", "ours-dp3", "--evals", "2", "--name", "zz_budget_check"],
+                              cwd=BENCH, capture_output=True, text=True, timeout=300)
+        assert proc.returncode != 0 and "evaluated at [266, 533, 800], not [400, 800]" in proc.stderr
     finally:
         for f in (BENCH / "results").glob("zz_budget_check*"):
             f.unlink()
