@@ -164,7 +164,8 @@ def run_ours(task: str, kind: str, seed: int, args) -> dict:
     import paper_table
 
     recorded = Record(RESULTS / f"{args.ours}_runs.json").read().get(paper_table.run_key(task, "point_cloud", policy, seed))
-    r = recorded or paper_table.run_one(task, "point_cloud", policy, demos(task, seed, args), args, args.work, seed)
+    r = recorded or paper_table.run_one(task, "point_cloud", policy, demos(task, seed, args), args, args.work, seed,
+                                        noise_study=False)
     evals = list(r["evals"])
     return {"task": task, "kind": kind, "seed": seed, "evals": evals,
             "steps_at": [args.steps * k // len(evals) for k in range(1, len(evals) + 1)], "final": evals[-1],
@@ -182,6 +183,25 @@ def _run_ours_robofactory(task, kind, policy, seed, b) -> dict:
     return {"task": task, "kind": kind, "seed": seed, "evals": evals,
             "steps_at": [b.steps * k // len(evals) for k in range(1, len(evals) + 1)], "final": evals[-1],
             "score": r["score"], "seconds": r.get("train_seconds"), "from": source if recorded else "here"}
+
+
+def in_progress(runs: dict, args) -> dict:
+    """``{(task, kind, seed): evaluations so far}`` of this plan's MetaWorld runs cut off (or still running) before
+    they were recorded: their partial files in the work folder, which the same command continues."""
+    import paper_table
+
+    out = {}
+    for seed in args.seeds:
+        for task in args.tasks:
+            for kind in args.kinds:
+                if task in ROBOFACTORY or run_key(task, kind, seed) in runs:
+                    continue
+                stem = f"{task}-{kind}-seed{seed}" if kind.startswith("official") else paper_table.run_name(
+                    task, "point_cloud", "cdp" if kind == "ours-cdp3" else "dp", seed)
+                evals = Partial(args.work / "partial" / f"{stem}.json").data.get("evals")
+                if evals:
+                    out[task, kind, seed] = list(evals)
+    return out
 
 
 def report(runs: dict, args, name: str):
@@ -219,7 +239,12 @@ def report(runs: dict, args, name: str):
         "- **final** = the last checkpoint's success; **top k** = the mean of the best k checkpoints (the paper: the "
         "top 5 of evaluations every 200 of 3000 epochs); seeds paired (a seed's four runs share demonstrations and "
         "evaluation episodes); success in %, mean ± std over seeds",
-        f"- record: [{name}_runs.json]({name}_runs.json); the same command resumes, `--report-only` rewrites this\n",
+        f"- record: [{name}_runs.json]({name}_runs.json); the same command resumes, `--report-only` rewrites this",
+        *[f"- **in progress**, not in the tables (the same command continues it): {task} {LABEL[kind]} seed {seed}, "
+          + ", ".join(f"{100 * e:.0f} %" for e in evals) + " at " + ", ".join(
+              str(budget(task, args).steps * k // budget(task, args).evals) for k in range(1, len(evals) + 1))
+          + " steps" for (task, kind, seed), evals in in_progress(runs, args).items()],
+        "",
         "| task | metric | seeds (each column) | official CDP3 | official DP3 | our CDP3 | our DP3 | paper CDP3 / DP3 |",
         "|---|---|---|---|---|---|---|---|"]
 
@@ -300,6 +325,13 @@ def _plot(runs, args, name) -> str:
             ys = [[100 * r["evals"][i] for r in rs if len(r["evals"]) > i] for i in range(len(steps))]
             ax.errorbar(steps, [statistics.mean(y) for y in ys], yerr=[std(y) for y in ys], marker="o", capsize=3,
                         label=f"{LABEL[kind]} ({len(rs)} seeds)", linestyle="--" if kind.startswith("ours") else "-")
+        for (t, kind, seed), evals in in_progress(runs, args).items():
+            if t == task:
+                b = budget(task, args)
+                ax.plot([b.steps * k // b.evals for k in range(1, len(evals) + 1)], [100 * e for e in evals],
+                        marker="x", linestyle=":", label=f"{LABEL[kind]} seed {seed} (in progress)")
+        ax.set_ylim(-3, 103)  # success on one scale, whatever the curves span
+        ax.set_xlim(0, budget(task, args).steps * 1.04)
         ax.set_title(f"{task} (point clouds)")
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("success (%)")

@@ -65,8 +65,9 @@ def run_name(task, obs, kind, seed) -> str:
     return f"{task}-{obs}-{kind}" + (f"-seed{seed}" if seed else "")
 
 
-def run_one(task, obs, policy_kind, ds, args, work: Path, seed: int = 0) -> dict:
-    """A seed varies the demonstrations (``dataset``), the training and the evaluation episodes together."""
+def run_one(task, obs, policy_kind, ds, args, work: Path, seed: int = 0, noise_study: bool = True) -> dict:
+    """A seed varies the demonstrations (``dataset``), the training and the evaluation episodes together;
+    ``noise_study`` adds the point-noise evaluations on :data:`NOISE_TASKS` (this table's, not other studies')."""
     name = run_name(task, obs, policy_kind, seed)
     tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
                        ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
@@ -90,7 +91,7 @@ def run_one(task, obs, policy_kind, ds, args, work: Path, seed: int = 0) -> dict
            "score": sum(best) / len(best), "seconds": round(time.time() - t0),
            "train_seconds": round(trainer.train_seconds),
            "final_loss": sum(trainer.history[-50:]) / max(1, len(trainer.history[-50:]))}
-    if obs == "point_cloud" and task in NOISE_TASKS:
+    if noise_study and obs == "point_cloud" and task in NOISE_TASKS:
         noise = part.data.setdefault("noise", {})
         for n in NOISE_LEVELS:
             if str(n) not in noise:

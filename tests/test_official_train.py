@@ -296,6 +296,20 @@ def test_official_train_quick_mode_runs_resumes_and_reports(tmp_path):
     assert (results / "official_train_quick.png").stat().st_size > 1000
     again = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=300)  # all recorded: nothing reruns
     assert again.returncode == 0 and "seed0 evals" not in again.stdout
+    # Runs cut off before they were recorded show in the report from their partial files, which resume them.
+    for key in ("reach/official-dp3/seed0", "reach/ours-cdp3/seed0"):
+        del runs[key]
+    (results / "official_train_quick_runs.json").write_text(json.dumps(runs))
+    partial = tmp_path / "official_train_quick" / "partial"
+    partial.mkdir(parents=True, exist_ok=True)
+    (partial / "reach-official-dp3-seed0.json").write_text(json.dumps({"evals": [0.5]}))
+    (partial / "reach-point_cloud-cdp.json").write_text(json.dumps({"evals": [0.25]}))
+    shown = subprocess.run(cmd + ["--report-only"], cwd=BENCH, capture_output=True, text=True, timeout=300)
+    assert shown.returncode == 0, shown.stderr[-3000:]
+    table = (results / "official_train_quick.md").read_text()
+    assert "in progress**, not in the tables (the same command continues it): reach official DP3 seed 0, 50 % at 2 " \
+           "steps" in table and "reach our CDP3 seed 0, 25 % at 2 steps" in table
+    assert "| reach | final | 1 / 0 / 0 / 1 |" in table
 
 
 @needs_official
