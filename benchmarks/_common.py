@@ -57,6 +57,17 @@ def step_flops(fn, attention: bool = True) -> int:
     return counter.get_total_flops()
 
 
+def check_device(device: str, script: str) -> str:
+    """``device`` where this torch build has it, else the script stops naming it (as ``cdp train --device``)."""
+    from cdp.cli import CLIError, _check_device
+
+    try:
+        _check_device(device)
+    except CLIError as err:
+        raise SystemExit(f"{script}: {err}") from None
+    return device
+
+
 def set_threads(n: int) -> int:
     """torch's intra-op threads: ``n``, but no more than the usable cores (a thread more than the cores makes
     every small op wait for one that is not running). Returns the count set."""

@@ -214,13 +214,15 @@ class OfficialTrainer:
     LR scheduler step, EMA step (no gradient clipping, as there). ``save`` / ``resume`` keep every state
     (weights, EMA weights and step, optimiser, schedule, RNGs), so a resumed run is the one it cut off."""
 
-    def __init__(self, off, settings: dict, dataset, steps: int, batch_size: int, seed: int = 0):
+    def __init__(self, off, settings: dict, dataset, steps: int, batch_size: int, seed: int = 0,
+                 device: str = "cpu"):
         torch.manual_seed(seed)
         shape = tuple(dataset.frames.get("point_cloud").shape[1:])
-        self.settings, self.steps, self.batch_size = settings, steps, batch_size
+        self.settings, self.steps, self.batch_size, self.device = settings, steps, batch_size, torch.device(device)
         self.model = build_official(off, settings, shape, dataset.frames.get("agent_pos").shape[-1],
                                     dataset.frames.get("action").shape[-1])
         self.model.set_normalizer(official_normalizer(off, dataset))
+        self.model.to(self.device)  # its normalizer too (a module), before the EMA copy and the optimiser
         self.ema_model = copy.deepcopy(self.model)
         self.ema = off.EMAModel(model=self.ema_model, update_after_step=0, inv_gamma=1.0, min_value=0.0,
                                 **settings["ema"])
@@ -239,7 +241,10 @@ class OfficialTrainer:
 
         t0 = time.time()
         self.model.train()
-        loss, _ = self.model.compute_loss(self.batches.sample(self.batch_size))
+        batch = self.batches.sample(self.batch_size)
+        batch = {k: ({n: x.to(self.device) for n, x in v.items()} if isinstance(v, dict) else v.to(self.device))
+                 for k, v in batch.items()}
+        loss, _ = self.model.compute_loss(batch)
         loss.backward()
         self.optimizer.step()
         self.optimizer.zero_grad()
@@ -259,7 +264,8 @@ class OfficialTrainer:
         return {"model": self.model.state_dict(), "ema_model": self.ema_model.state_dict(),
                 "ema": {"decay": self.ema.decay, "optimization_step": self.ema.optimization_step},
                 "optimizer": self.optimizer.state_dict(), "lr_scheduler": self.lr_scheduler.state_dict(),
-                "rng": {"torch": torch.get_rng_state(), "batches": self.batches.gen.bit_generator.state},
+                "rng": {"torch": torch.get_rng_state(), "batches": self.batches.gen.bit_generator.state,
+                        **({"cuda": torch.cuda.get_rng_state(self.device)} if self.device.type == "cuda" else {})},
                 "step": self.step, "losses": self.losses, "train_seconds": self.train_seconds}
 
     def save(self, path):
@@ -269,13 +275,15 @@ class OfficialTrainer:
         atomic_save(self.state(), Path(path))
 
     def resume(self, path):
-        ckpt = torch.load(path, weights_only=False)
+        ckpt = torch.load(path, weights_only=False, map_location="cpu")  # load_state_dict copies onto the device
         self.model.load_state_dict(ckpt["model"])
         self.ema_model.load_state_dict(ckpt["ema_model"])
         self.ema.decay, self.ema.optimization_step = ckpt["ema"]["decay"], ckpt["ema"]["optimization_step"]
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
         torch.set_rng_state(ckpt["rng"]["torch"])
+        if self.device.type == "cuda" and "cuda" in ckpt["rng"]:  # its noise is drawn on the device
+            torch.cuda.set_rng_state(ckpt["rng"]["cuda"], self.device)
         self.batches.gen.bit_generator.state = ckpt["rng"]["batches"]
         self.step, self.losses, self.train_seconds = ckpt["step"], list(ckpt["losses"]), ckpt["train_seconds"]
         return self
@@ -318,7 +326,7 @@ class OfficialActor(TensorDictModuleBase):
             groups.setdefault(self.rows[i]["calls"], []).append(i)
         for calls, rows in groups.items():
             self._load([self.rows[i]["state"] for i in rows], calls)
-            obs = {k: flat.get(k)[rows].float() for k in OBS_KEYS}
+            obs = {k: flat.get(k)[rows].float().to(self.policy.device) for k in OBS_KEYS}
             actions = self.policy.predict_action(obs)["action"]  # (rows, n_action_steps, Da)
             for j, i in enumerate(rows):
                 self.rows[i]["queue"] = list(actions[j].unbind(0))
@@ -326,7 +334,7 @@ class OfficialActor(TensorDictModuleBase):
                 self.rows[i]["calls"] += 1
         action = torch.stack([self.rows[i]["queue"].pop(0) for i in range(flat.shape[0])])
         action = action.reshape(*td.batch_size, -1)
-        td.set("action", action.to(td.device) if td.device is not None else action)
+        td.set("action", action.to(td.device if td.device is not None else flat.get("agent_pos").device))
         return td
 
     def _load(self, states, calls: int):

@@ -1,7 +1,8 @@
 """The official CDP3 and DP3 trained beside ours: the same demonstrations, budget, evaluation episodes and seeds.
 
     python benchmarks/official_train.py --official PATH [--tasks disassemble bin-picking lift-barrier] [--seeds 0 1 2]
-        [--steps 800] [--batch-size 32] [--evals 3] [--name official_train] [--quick] [--report-only] [--dry-run]
+        [--steps 800] [--batch-size 32] [--evals 3] [--name official_train] [--device cpu] [--quick] [--report-only]
+        [--dry-run]
 
 ``PATH`` is a folder of the official code (GaavaMa/Causal-Diffusion-Policy: the folder that holds its
 ``diffusion_policy`` package). Nothing of it is copied here (``_official.py`` imports it, shims its old pins,
@@ -35,6 +36,9 @@ Another budget is another study: give it its own ``--name`` (its record, and its
 ``outputs/<name>``) and ``--ours NAME``, since ``paper_table_runs.json`` holds ours at paper_table.py's
 budget only; ours are then trained here, as paper_table.py trains them. The long run toward the paper's
 budget: ``--tasks disassemble --seeds 0 --steps 4000 --evals 5 --name official_long --ours official_long_ours``.
+A run cut off before it was recorded shows in the report (and plot) as "in progress", from its partial file.
+``--device cuda`` trains and samples all four on a GPU (the envs stay on the CPU), the route to the paper's
+budget (``--steps 96000 --batch-size 64 --evals 15 --best 5``: about 3 days on our 2-core CPUs).
 Writes ``results/official_train.md`` and ``official_train.png`` (success against steps, all four).
 """
 from __future__ import annotations
@@ -46,7 +50,7 @@ from pathlib import Path
 
 import torch
 
-from _common import RESULTS, header, save_fig, set_threads, write
+from _common import RESULTS, check_device, header, save_fig, set_threads, write
 from _official import OfficialActor, OfficialTrainer, load_official, official_settings
 from _study import T95, Partial, Record, paired, print_left, run_plan, std
 
@@ -123,7 +127,8 @@ def run_official(task: str, kind: str, seed: int, off, args) -> dict:
     name = f"{task}-{kind}-seed{seed}"
     part = Partial(args.work / "partial" / f"{name}.json")
     ckpt = args.work / name / "checkpoint.pt"
-    trainer = OfficialTrainer(off, settings(kind, args), ds, steps=args.steps, batch_size=args.batch_size, seed=seed)
+    trainer = OfficialTrainer(off, settings(kind, args), ds, steps=args.steps, batch_size=args.batch_size, seed=seed,
+                              device=args.device)
     at = [args.steps * k // args.evals for k in range(1, args.evals + 1)]
     evals = part.data.setdefault("evals", [])
     if evals and ckpt.exists() and torch.load(ckpt, weights_only=False)["step"] == at[len(evals) - 1]:
@@ -361,6 +366,8 @@ def main():
     p.add_argument("--kinds", nargs="*", default=list(KINDS), choices=KINDS)
     p.add_argument("--ours", default="paper_table", help="the record of our runs: results/<ours>_runs.json")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--device", default="cpu",
+                   help="where all four train and act (cuda: a GPU); the envs stay on the CPU")
     p.add_argument("--name", default="official_train", help="results/<name>.md and <name>_runs.json: another budget, "
                    "another name")
     p.add_argument("--work", type=Path, default=None, help="checkpoints, partial runs, datasets (default: outputs/<name>)")
@@ -380,6 +387,7 @@ def main():
     if args.warmup is None:  # the rule paper_table.run_one gives ours, so that any --steps keeps all four alike
         args.warmup = min(200, args.steps // 10)
     args.threads = set_threads(args.threads)
+    check_device(args.device, "official_train")
     record = Record(RESULTS / f"{name}_runs.json")
     runs = record.read()
     if args.report_only:

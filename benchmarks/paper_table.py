@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from _common import RESULTS, header, set_threads
+from _common import RESULTS, check_device, header, set_threads
 from _study import Partial, Record, TrainerFactory, median_or, paired, print_left, run_plan, std, train_evaluating
 from cdp.cli import _build_policy
 from cdp.data import DemoDataset, collect_demos
@@ -70,7 +70,8 @@ def run_one(task, obs, policy_kind, ds, args, work: Path, seed: int = 0, noise_s
     ``noise_study`` adds the point-noise evaluations on :data:`NOISE_TASKS` (this table's, not other studies')."""
     name = run_name(task, obs, policy_kind, seed)
     tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
-                       ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
+                       ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100,
+                       device=args.device)
     env_kwargs = ds.meta.get("env_kwargs", {})
 
     def success(p, noise=0.0):
@@ -125,6 +126,8 @@ def main():
     p = argparse.ArgumentParser()
     add_budget(p)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--device", default="cpu",
+                   help="where the policies train and act (cuda: a GPU); the envs stay on the CPU")
     p.add_argument("--tasks", nargs="*", default=list(TASKS))
     p.add_argument("--seeds", type=int, nargs="*", default=[0], help="each seed varies the demonstrations, training "
                    "and evaluation together; the table gives the mean and spread over the seeds run")
@@ -141,6 +144,7 @@ def main():
         args.tasks = ["reach"]
         args.work = args.work.parent / "paper_table_quick"  # never resume a real run's checkpoints at 4 steps
     set_threads(args.threads)
+    check_device(args.device, "paper_table")
     name = "paper_table_quick" if args.quick else args.name
     record = Record(RESULTS / f"{name}_runs.json")
     runs = record.read()

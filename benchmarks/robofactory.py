@@ -31,7 +31,7 @@ from pathlib import Path
 
 import torch
 
-from _common import RESULTS, header, set_threads
+from _common import RESULTS, check_device, header, set_threads
 from _study import Partial, Record, TrainerFactory, binomial_se, mean_std, median_or, print_left, run_plan
 from _study import train_evaluating
 from cdp.envs import default_max_steps, eval_max_steps
@@ -187,7 +187,8 @@ def train_and_evaluate(study, task, obs, points, kind, seed, args, changes=None,
 
     ds = dataset(task, obs, points, seed, args)
     tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(200, args.steps // 10),
-                       ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100)
+                       ema_max=0.999, seed=seed, checkpoint_every=args.steps, log_every=100,
+                       device=args.device)
     run_dir = run_folder(study, task, obs, points, kind, seed, args, changes)
     part = Partial(run_dir.with_name(run_dir.name + ".partial.json"))
     factory = TrainerFactory(lambda: _build_policy(ds, model_config(kind, args, **(changes or {})), kind, seed=seed),
@@ -461,6 +462,8 @@ def main():
     p.add_argument("--eval-envs", type=int, default=BUDGET["eval_envs"])
     p.add_argument("--width", type=int, default=BUDGET["width"])
     p.add_argument("--layers", type=int, default=BUDGET["layers"])
+    p.add_argument("--device", default="cpu",
+                   help="where the policies train and act (cuda: a GPU); the envs stay on the CPU")
     p.add_argument("--work", type=Path, default=Path("outputs/robofactory"))
     p.add_argument("--quick", action="store_true", help="a tiny setting, for the test suite")
     p.add_argument("--settings", nargs="*", default=None,
@@ -476,6 +479,7 @@ def main():
         args.width, args.layers = 32, 1
         args.work = args.work.parent / "robofactory_quick"
     set_threads(2)
+    check_device(args.device, "robofactory")
     name = "robofactory_quick" if args.quick else "robofactory"
     # keyed anew: a record written before a key's format changed still finds its runs
     record = Record(RESULTS / f"{name}_runs.json", rekey=_key)

@@ -488,6 +488,16 @@ def test_official_train_refuses_a_record_made_at_another_budget():
             f.unlink()
 
 
+@pytest.mark.parametrize("script", ["official_train.py", "paper_table.py", "robofactory.py"])
+def test_studies_refuse_a_device_torch_does_not_have_naming_it(script):
+    """``--device`` takes the studies to a GPU; one torch cannot use stops the study before any run, named."""
+    extra = {"official_train.py": ["--official", "/nonexistent"], "robofactory.py": ["table"]}.get(script, [])
+    proc = subprocess.run([sys.executable, script, *extra, "--device", "gpu0", "--dry-run"], cwd=BENCH,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert f"{script.removesuffix('.py')}: --device gpu0: not a torch device" in proc.stderr, proc.stderr[-2000:]
+
+
 def test_official_train_pairs_ours_from_paper_table_only_at_its_budget():
     """paper_table_runs.json's runs of ours hold no budget: at --steps 1600 official_train must train ours anew
     (``--ours NAME``), not pair the 800-step ones with 1600-step official runs."""
