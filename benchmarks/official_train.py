@@ -125,7 +125,7 @@ def run_official(task: str, kind: str, seed: int, off, args) -> dict:
     args = budget(task, args)
     ds = demos(task, seed, args)
     name = f"{task}-{kind}-seed{seed}"
-    part = Partial(args.work / "partial" / f"{name}.json")
+    part = Partial(partial_file(task, kind, seed, args))
     ckpt = args.work / name / "checkpoint.pt"
     trainer = OfficialTrainer(off, settings(kind, args), ds, steps=args.steps, batch_size=args.batch_size, seed=seed,
                               device=args.device)
@@ -190,20 +190,26 @@ def _run_ours_robofactory(task, kind, policy, seed, b) -> dict:
             "score": r["score"], "seconds": r.get("train_seconds"), "from": source if recorded else "here"}
 
 
+def partial_file(task: str, kind: str, seed: int, args) -> Path:
+    """Where a run keeps its evaluations until it is recorded: the official runs' own name (any task), ours
+    ``paper_table.run_one``'s (MetaWorld; on RoboFactory ours are robofactory.py's runs, with their own)."""
+    import paper_table
+
+    stem = f"{task}-{kind}-seed{seed}" if kind.startswith("official") else paper_table.run_name(
+        task, "point_cloud", "cdp" if kind == "ours-cdp3" else "dp", seed)
+    return args.work / "partial" / f"{stem}.json"
+
+
 def in_progress(runs: dict, args) -> dict:
     """``{(task, kind, seed): evaluations so far}`` of this plan's MetaWorld runs cut off (or still running) before
     they were recorded: their partial files in the work folder, which the same command continues."""
-    import paper_table
-
     out = {}
     for seed in args.seeds:
         for task in args.tasks:
             for kind in args.kinds:
                 if task in ROBOFACTORY or run_key(task, kind, seed) in runs:
                     continue
-                stem = f"{task}-{kind}-seed{seed}" if kind.startswith("official") else paper_table.run_name(
-                    task, "point_cloud", "cdp" if kind == "ours-cdp3" else "dp", seed)
-                evals = Partial(args.work / "partial" / f"{stem}.json").data.get("evals")
+                evals = Partial(partial_file(task, kind, seed, args)).data.get("evals")
                 if evals:
                     out[task, kind, seed] = list(evals)
     return out
@@ -417,7 +423,8 @@ def main():
         return run_official(task, kind, seed, off, args) if kind.startswith("official") else run_ours(task, kind, seed, args)
 
     def recorded(q):
-        Partial(args.work / "partial" / f"{q[0]}-{q[1]}-seed{q[2]}.json").done()
+        if q[1].startswith("official") or q[0] not in ROBOFACTORY:  # robofactory.py ends its own runs' files
+            Partial(partial_file(*q, args)).done()
 
     said = lambda key, r: f"evals {r['evals']} final {r['final']:.2f} score {r['score']:.2f} ({r.get('seconds')} s)"
     runs = run_plan(plan, record, lambda q: run_key(*q), run, said=said, recorded=recorded)

@@ -310,6 +310,12 @@ def test_official_train_quick_mode_runs_resumes_and_reports(tmp_path):
     assert "in progress**, not in the tables (the same command continues it): reach official DP3 seed 0, 50 % at 2 " \
            "steps" in table and "reach our CDP3 seed 0, 25 % at 2 steps" in table
     assert "| reach | final | 1 / 0 / 0 / 1 |" in table
+    # a run recorded ends its partial file, ours' (paper_table's name) as the official ones'
+    rerun = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=900)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert sorted(json.loads((results / "official_train_quick_runs.json").read_text())) == sorted(
+        f"reach/{k}/seed0" for k in ("official-cdp3", "official-dp3", "ours-cdp3", "ours-dp3"))
+    assert not list(partial.glob("*.json"))
 
 
 @needs_official
