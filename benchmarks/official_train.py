@@ -121,7 +121,8 @@ def evaluate_on(task: str, actor, seed: int, ds, args) -> dict:
 
 def run_official(task: str, kind: str, seed: int, off, args) -> dict:
     """Train one official policy to ``args.steps``, evaluating its EMA at ``args.evals`` evenly spaced steps;
-    resumes from its last evaluation (the checkpoint written there)."""
+    resumes from the checkpoint of its last kept evaluation, or of the one it was cut off in (as
+    ``_study.train_evaluating`` resumes ours)."""
     args = budget(task, args)
     ds = demos(task, seed, args)
     name = f"{task}-{kind}-seed{seed}"
@@ -129,23 +130,27 @@ def run_official(task: str, kind: str, seed: int, off, args) -> dict:
     ckpt = args.work / name / "checkpoint.pt"
     trainer = OfficialTrainer(off, settings(kind, args), ds, steps=args.steps, batch_size=args.batch_size, seed=seed,
                               device=args.device)
-    at = [args.steps * k // args.evals for k in range(1, args.evals + 1)]
-    evals = part.data.setdefault("evals", [])
-    if evals and ckpt.exists() and torch.load(ckpt, weights_only=False)["step"] == at[len(evals) - 1]:
+    at = checkpoints(args)
+    evals, successes = part.data.setdefault("evals", []), part.data.setdefault("successes", [])
+    k = len(evals)
+    resumable = {at[k - 1] if 0 < k <= len(at) else None, at[k] if k < len(at) else None} - {None}
+    if ckpt.exists() and torch.load(ckpt, weights_only=False)["step"] in resumable:
         trainer.resume(ckpt)
-    else:
+    else:  # another budget's checkpoint, or evaluations no checkpoint explains: start over
         evals.clear()
+        successes.clear()
     t0 = time.time()
     for k in range(len(evals), args.evals):
-        trainer.fit(at[k] - trainer.step)
-        trainer.save(ckpt)
+        if trainer.step < at[k]:
+            trainer.fit(at[k] - trainer.step)
+            trainer.save(ckpt)
         r = evaluate_on(task, OfficialActor(trainer.ema_model), seed, ds, args)
         evals.append(r["success_rate"])
-        part.data.setdefault("successes", []).append(r["successes"])
+        successes.append(r["successes"])
         part.keep()
     best = sorted(evals, reverse=True)[: args.best]
     return {"task": task, "kind": kind, "seed": seed, "evals": list(evals), "steps_at": at, "final": evals[-1],
-            "score": sum(best) / len(best), "successes": part.data.get("successes", []),
+            "score": sum(best) / len(best), "successes": list(successes),
             "seconds": round(time.time() - t0), "train_seconds": round(trainer.train_seconds),
             "final_loss": statistics.mean(trainer.losses[-50:]),
             "params": sum(p.numel() for p in trainer.model.parameters())}
@@ -190,6 +195,11 @@ def _run_ours_robofactory(task, kind, policy, seed, b) -> dict:
             "score": r["score"], "seconds": r.get("train_seconds"), "from": source if recorded else "here"}
 
 
+def checkpoints(b) -> list[int]:
+    """The steps a budget ``b`` (``budget(task, args)``) evaluates at: ``b.evals`` evenly spaced, the last its end."""
+    return [b.steps * k // b.evals for k in range(1, b.evals + 1)]
+
+
 def partial_file(task: str, kind: str, seed: int, args) -> Path:
     """Where a run keeps its evaluations until it is recorded: the official runs' own name (any task), ours
     ``paper_table.run_one``'s (MetaWorld; on RoboFactory ours are robofactory.py's runs, with their own)."""
@@ -201,13 +211,13 @@ def partial_file(task: str, kind: str, seed: int, args) -> Path:
 
 
 def in_progress(runs: dict, args) -> dict:
-    """``{(task, kind, seed): evaluations so far}`` of this plan's MetaWorld runs cut off (or still running) before
-    they were recorded: their partial files in the work folder, which the same command continues."""
+    """``{(task, kind, seed): evaluations so far}`` of this plan's runs cut off (or still running) before they
+    were recorded: their partial files in the work folder, which the same command continues."""
     out = {}
     for seed in args.seeds:
         for task in args.tasks:
             for kind in args.kinds:
-                if task in ROBOFACTORY or run_key(task, kind, seed) in runs:
+                if run_key(task, kind, seed) in runs or (task in ROBOFACTORY and kind.startswith("ours")):
                     continue
                 evals = Partial(partial_file(task, kind, seed, args)).data.get("evals")
                 if evals:
@@ -216,6 +226,8 @@ def in_progress(runs: dict, args) -> dict:
 
 
 def report(runs: dict, args, name: str):
+    progress = in_progress(runs, args)
+
     def scores(task, kind, metric):
         return {r["seed"]: r[metric] for k, r in runs.items() if r["task"] == task and r["kind"] == kind}
 
@@ -252,9 +264,9 @@ def report(runs: dict, args, name: str):
         "evaluation episodes); success in %, mean ± std over seeds",
         f"- record: [{name}_runs.json]({name}_runs.json); the same command resumes, `--report-only` rewrites this",
         *[f"- **in progress**, not in the tables (the same command continues it): {task} {LABEL[kind]} seed {seed}, "
-          + ", ".join(f"{100 * e:.0f} %" for e in evals) + " at " + ", ".join(
-              str(budget(task, args).steps * k // budget(task, args).evals) for k in range(1, len(evals) + 1))
-          + " steps" for (task, kind, seed), evals in in_progress(runs, args).items()],
+          + ", ".join(f"{100 * e:.0f} %" for e in evals) + " at "
+          + ", ".join(map(str, checkpoints(budget(task, args))[:len(evals)])) + " steps"
+          for (task, kind, seed), evals in progress.items()],
         "",
         "| task | metric | seeds (each column) | official CDP3 | official DP3 | our CDP3 | our DP3 | paper CDP3 / DP3 |",
         "|---|---|---|---|---|---|---|---|"]
@@ -291,7 +303,7 @@ def report(runs: dict, args, name: str):
                              f"{m:+.1f} ± {se:.1f} | {len(both)} | {verdict} ({LABEL[a]} ahead in {ahead}) | "
                              f"{f'{mdd:.0f}' if se else '-'} |")
     lines += ["", *DIFFERENCES]
-    write(name, "\n".join(lines) + "\n" + _plot(runs, args, name))
+    write(name, "\n".join(lines) + "\n" + _plot(runs, progress, args, name))
 
 
 # Read from the official code (policy/cdp3.py, model/diffusion/causal_transformer.py, config/cdp3.yaml,
@@ -320,7 +332,7 @@ DIFFERENCES = [
 ]
 
 
-def _plot(runs, args, name) -> str:
+def _plot(runs, progress, args, name) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -336,10 +348,9 @@ def _plot(runs, args, name) -> str:
             ys = [[100 * r["evals"][i] for r in rs if len(r["evals"]) > i] for i in range(len(steps))]
             ax.errorbar(steps, [statistics.mean(y) for y in ys], yerr=[std(y) for y in ys], marker="o", capsize=3,
                         label=f"{LABEL[kind]} ({len(rs)} seeds)", linestyle="--" if kind.startswith("ours") else "-")
-        for (t, kind, seed), evals in in_progress(runs, args).items():
+        for (t, kind, seed), evals in progress.items():
             if t == task:
-                b = budget(task, args)
-                ax.plot([b.steps * k // b.evals for k in range(1, len(evals) + 1)], [100 * e for e in evals],
+                ax.plot(checkpoints(budget(task, args))[:len(evals)], [100 * e for e in evals],
                         marker="x", linestyle=":", label=f"{LABEL[kind]} seed {seed} (in progress)")
         ax.set_ylim(-3, 103)  # success on one scale, whatever the curves span
         ax.set_xlim(0, budget(task, args).steps * 1.04)
@@ -404,8 +415,7 @@ def main():
         return print_left("official_train", len(todo), len(plan), 0.2 * len(todo))
     # A run is keyed by task, kind and seed only: a record made at another budget must not stand in for this one.
     for task, kind, seed in plan:
-        r, b = runs.get(run_key(task, kind, seed)), budget(task, args)
-        at = [b.steps * k // b.evals for k in range(1, b.evals + 1)]  # --steps and --evals both show here
+        r, at = runs.get(run_key(task, kind, seed)), checkpoints(budget(task, args))  # --steps and --evals both
         if r and r["steps_at"] != at:
             raise SystemExit(f"official_train: results/{name}_runs.json holds {run_key(task, kind, seed)} trained to "
                              f"{r['steps_at'][-1]} steps, evaluated at {r['steps_at']}, not {at}: give this budget "

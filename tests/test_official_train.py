@@ -302,19 +302,24 @@ def test_official_train_quick_mode_runs_resumes_and_reports(tmp_path):
     (results / "official_train_quick_runs.json").write_text(json.dumps(runs))
     partial = tmp_path / "official_train_quick" / "partial"
     partial.mkdir(parents=True, exist_ok=True)
-    (partial / "reach-official-dp3-seed0.json").write_text(json.dumps({"evals": [0.5]}))
+    (partial / "reach-official-dp3-seed0.json").write_text(json.dumps({"evals": [0.3], "successes": [[True, False]]}))
     (partial / "reach-point_cloud-cdp.json").write_text(json.dumps({"evals": [0.25]}))
     shown = subprocess.run(cmd + ["--report-only"], cwd=BENCH, capture_output=True, text=True, timeout=300)
     assert shown.returncode == 0, shown.stderr[-3000:]
     table = (results / "official_train_quick.md").read_text()
-    assert "in progress**, not in the tables (the same command continues it): reach official DP3 seed 0, 50 % at 2 " \
+    assert "in progress**, not in the tables (the same command continues it): reach official DP3 seed 0, 30 % at 2 " \
            "steps" in table and "reach our CDP3 seed 0, 25 % at 2 steps" in table
     assert "| reach | final | 1 / 0 / 0 / 1 |" in table
-    # a run recorded ends its partial file, ours' (paper_table's name) as the official ones'
+    # (0.3 and 0.25: no evaluation of 2 episodes gives them, so a redone one cannot pass as kept.)
+    # Both were cut off in their last evaluation (their checkpoints are at the final step): the rerun resumes
+    # there, keeps the evaluation made, makes the last, and ends the partial files, ours' (paper_table's name) too.
     rerun = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=900)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
-    assert sorted(json.loads((results / "official_train_quick_runs.json").read_text())) == sorted(
-        f"reach/{k}/seed0" for k in ("official-cdp3", "official-dp3", "ours-cdp3", "ours-dp3"))
+    runs = json.loads((results / "official_train_quick_runs.json").read_text())
+    assert sorted(runs) == sorted(f"reach/{k}/seed0" for k in ("official-cdp3", "official-dp3", "ours-cdp3", "ours-dp3"))
+    assert runs["reach/official-dp3/seed0"]["evals"][0] == 0.3 and len(runs["reach/official-dp3/seed0"]["evals"]) == 2
+    assert runs["reach/official-dp3/seed0"]["successes"][0] == [True, False]
+    assert runs["reach/ours-cdp3/seed0"]["evals"][0] == 0.25 and len(runs["reach/ours-cdp3/seed0"]["evals"]) == 2
     assert not list(partial.glob("*.json"))
 
 
