@@ -3,7 +3,8 @@
 A study is a plan of runs (train one policy, evaluate it), each run keyed. What every study needs of it:
 
 - :class:`Record`: the finished runs in ``results/<name>_runs.json``, written atomically under a lock, so an
-  interrupted command loses nothing and commands for other seeds may run side by side.
+  interrupted command loses nothing and commands for other seeds may run side by side; a run being trained is
+  claimed (:meth:`Record.running`), so two commands whose seeds overlap never train the same run twice.
 - :class:`Partial`: one run's evaluations so far, in the work folder until the run is recorded, so a run cut
   off mid-evaluation keeps what it has.
 - :func:`train_evaluating`: train to the run's steps, evaluating the EMA at evenly spaced checkpoints, resuming
@@ -20,6 +21,7 @@ import contextlib
 import fcntl
 import json
 import math
+import re
 import statistics
 from pathlib import Path
 
@@ -58,6 +60,21 @@ class Record:
         with open(self.path.with_name(self.path.name + ".lock"), "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             yield self._read()
+
+    @contextlib.contextmanager
+    def running(self, key: str):
+        """Claim run ``key`` for this command while it trains: yields True, or False where another command holds
+        it (two commands for overlapping seeds each train the runs the other is not training). The claim is an
+        ``flock`` on ``<file>.running/<key>.lock``, so a command that dies lets go of its runs."""
+        folder = self.path.with_name(self.path.name + ".running")
+        folder.mkdir(parents=True, exist_ok=True)
+        with open(folder / (re.sub(r"[^A-Za-z0-9._-]", "_", key) + ".lock"), "w") as lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                yield False
+                return
+            yield True
 
     def add(self, key: str, run: dict) -> dict:
         """The record on disk with ``run`` added under ``key``, written back; returns the whole record."""
@@ -129,17 +146,20 @@ def train_evaluating(factory: TrainerFactory, steps: int, n_evals: int, evaluate
 
 def run_plan(plan, record: Record, key, run, said=lambda key, run: "", recorded=lambda q: None) -> dict:
     """Run each planned run ``q`` whose ``key(q)`` is not in the record yet (``run(q) -> dict``), adding each to
-    the record as it ends (one another command recorded meanwhile is skipped), then ``recorded(q)`` (e.g. its
-    :class:`Partial` done with); returns the record. Prints a line a run, with ``said(key, run)``."""
-    runs = record.read()
+    the record as it ends, then ``recorded(q)`` (e.g. its :class:`Partial` done with). A run another command
+    is training (:meth:`Record.running`) or has recorded meanwhile is left to it. Prints a line a run, with
+    ``said(key, run)``; returns the record as it is on disk at the end."""
     for q in plan:
-        with record.locked() as runs:
-            if key(q) in runs:
+        with record.running(key(q)) as ours:
+            if not ours:
+                print(f"{key(q)}: another command is training it; left to that one", flush=True)
                 continue
-        runs = record.add(key(q), run(q))
-        recorded(q)
+            if key(q) in record.read():
+                continue
+            runs = record.add(key(q), run(q))
+            recorded(q)
         print(key(q), said(key(q), runs[key(q)]), flush=True)
-    return runs
+    return record.read()
 
 
 def print_left(command: str, left: int, total: int, hours: float):

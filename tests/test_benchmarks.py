@@ -412,6 +412,34 @@ def test_study_commands_for_other_seeds_add_to_the_record_on_disk(tmp_path, monk
     assert sorted(rekeyed.read()) == ["seed0", "seed1", "seed2"]
 
 
+def test_a_run_another_study_command_is_training_is_left_to_it(tmp_path, monkeypatch, capsys):
+    """Two commands whose seeds overlap: a run the other is training (its claim held) is skipped, not trained a
+    second time; once the claim is let go unrecorded (that command died), the next command trains it; a run
+    recorded meanwhile is not trained again."""
+    monkeypatch.syspath_prepend(str(BENCH))
+    from _study import Record, run_plan
+
+    record = Record(tmp_path / "study_runs.json")
+    key = lambda q: f"reach/cdp/seed{q}"  # noqa: E731
+    trained = []
+
+    def run(q):
+        trained.append(q)
+        return {"seed": q}
+
+    with record.running(key(1)) as ours:
+        assert ours
+        with record.running(key(1)) as theirs:
+            assert not theirs
+        runs = run_plan([0, 1, 2], record, key, run)
+    assert trained == [0, 2] and sorted(runs) == [key(0), key(2)]
+    assert "reach/cdp/seed1: another command is training it" in capsys.readouterr().out
+    record.add(key(3), {"seed": 3})
+    runs = run_plan([0, 1, 2, 3], record, key, run)
+    assert trained == [0, 2, 1] and sorted(runs) == [key(0), key(1), key(2), key(3)]
+    assert runs[key(1)] == {"seed": 1} and runs[key(3)] == {"seed": 3}
+
+
 def test_study_runs_resume_from_their_last_evaluation(reach_data, tmp_path, monkeypatch):
     """A run cut off after its first of three evaluations continues from that evaluation's checkpoint: the
     evaluation kept is not redone, training is not redone, and the run ends with the weights and evaluations an
