@@ -431,7 +431,7 @@ def report(runs: dict, args, name: str) -> str:
                         continue
                     ax.errorbar(range(len(xs)), [100 * statistics.mean(v.values()) for v in vals],
                                 yerr=[100 * std(list(v.values())) for v in vals], fmt=style, capsize=3,
-                                label=f"{kind.upper()} ({len(vals[0])} seeds)")
+                                label=f"{kind.upper()} ({len(vals[0])} seed{'s' if len(vals[0]) > 1 else ''})")
                 ax.set_xticks(range(len(xs)), xs, fontsize=7)
                 ax.set_title(f"{task}: {deg}", fontsize=9)
                 ax.set_ylim(-5, 105)

@@ -347,7 +347,7 @@ def _plot(runs, progress, args, name) -> str:
             steps = rs[0]["steps_at"]
             ys = [[100 * r["evals"][i] for r in rs if len(r["evals"]) > i] for i in range(len(steps))]
             ax.errorbar(steps, [statistics.mean(y) for y in ys], yerr=[std(y) for y in ys], marker="o", capsize=3,
-                        label=f"{LABEL[kind]} ({len(rs)} seeds)", linestyle="--" if kind.startswith("ours") else "-")
+                        label=f"{LABEL[kind]} ({len(rs)} seed{'s' if len(rs) > 1 else ''})", linestyle="--" if kind.startswith("ours") else "-")
         for (t, kind, seed), evals in progress.items():
             if t == task:
                 ax.plot(checkpoints(budget(task, args))[:len(evals)], [100 * e for e in evals],
