@@ -667,7 +667,7 @@ def to_zarr(dataset: DemoDataset, out, key_map: dict | None = None) -> Path:
     except ImportError:
         raise DatasetError("writing zarr stores needs zarr: pip install 'cdp[import]'") from None
     out = Path(out)
-    if out.exists():
+    if out.exists() or out.is_symlink():  # a dangling link too: renaming the store onto it would drop the link
         raise DatasetError(f"{out} exists; cdp writes a zarr store only where nothing is")
     key_map = dict(key_map or {})
     names = {}
