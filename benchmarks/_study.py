@@ -68,13 +68,17 @@ class Record:
         ``flock`` on ``<file>.running/<key>.lock``, so a command that dies lets go of its runs."""
         folder = self.path.with_name(self.path.name + ".running")
         folder.mkdir(parents=True, exist_ok=True)
-        with open(folder / (re.sub(r"[^A-Za-z0-9._-]", "_", key) + ".lock"), "w") as lock:
+        path = folder / (re.sub(r"[^A-Za-z0-9._-]", "_", key) + ".lock")
+        with open(path, "w") as lock:
             try:
                 fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 yield False
                 return
             yield True
+            # Only after a normal exit (the run recorded): a command that took the claim from here on finds the
+            # run in the record, so removing the file the claim was on lets no second command train it.
+            path.unlink(missing_ok=True)
 
     def add(self, key: str, run: dict) -> dict:
         """The record on disk with ``run`` added under ``key``, written back; returns the whole record."""

@@ -438,6 +438,7 @@ def test_a_run_another_study_command_is_training_is_left_to_it(tmp_path, monkeyp
     runs = run_plan([0, 1, 2, 3], record, key, run)
     assert trained == [0, 2, 1] and sorted(runs) == [key(0), key(1), key(2), key(3)]
     assert runs[key(1)] == {"seed": 1} and runs[key(3)] == {"seed": 3}
+    assert not list(record.path.with_name(record.path.name + ".running").iterdir())  # claims of recorded runs go
 
 
 def test_study_runs_resume_from_their_last_evaluation(reach_data, tmp_path, monkeypatch):

@@ -7,6 +7,7 @@ GaavaMa/Causal-Diffusion-Policy) and are skipped, saying so, where none is given
 """
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -283,7 +284,7 @@ def test_official_actor_acts_in_a_collector_over_two_envs(bench, kind):
 def test_official_train_quick_mode_runs_resumes_and_reports(tmp_path):
     results = BENCH / "results"
     for f in results.glob("official_train_quick*"):
-        f.unlink()
+        shutil.rmtree(f) if f.is_dir() else f.unlink()  # the record's claims are a folder
     cmd = [sys.executable, "official_train.py", "--official", OFFICIAL, "--quick", "--work",
            str(tmp_path / "work")]
     proc = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=900)
@@ -329,7 +330,7 @@ def test_official_train_quick_mode_pairs_lift_barrier_with_robofactory_runs(tmp_
     the official models its two-arm state and actions."""
     results = BENCH / "results"
     for f in results.glob("official_train_quick*"):
-        f.unlink()
+        shutil.rmtree(f) if f.is_dir() else f.unlink()  # the record's claims are a folder
     cmd = [sys.executable, "official_train.py", "--official", OFFICIAL, "--quick", "--tasks", "lift-barrier",
            "--work", str(tmp_path / "work")]
     proc = subprocess.run(cmd, cwd=BENCH, capture_output=True, text=True, timeout=900)
