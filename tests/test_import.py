@@ -394,7 +394,7 @@ def test_a_dataset_written_as_a_dp3_zarr_reads_back_to_the_same_arrays(tmp_path,
     assert cli(["export-data", "--data", str(tmp_path / "data"), "--zarr", str(store)]) == 2   # never over a store
     (tmp_path / "link.zarr").symlink_to(tmp_path / "gone.zarr")  # nor over a link, dangling or not
     assert cli(["export-data", "--data", str(tmp_path / "data"), "--zarr", str(tmp_path / "link.zarr")]) == 2
-    assert "link.zarr exists" in capsys.readouterr().err and (tmp_path / "link.zarr").is_symlink()
+    assert "link.zarr is a symbolic link" in capsys.readouterr().err and (tmp_path / "link.zarr").is_symlink()
     assert not (tmp_path / "gone.zarr").exists()
     assert cli(["export-data", "--data", str(tmp_path / "data"), "--zarr", str(tmp_path / "x.zarr"),
                 "--map", "nope=state"]) == 2 and "not an observation" in capsys.readouterr().err

@@ -667,7 +667,9 @@ def to_zarr(dataset: DemoDataset, out, key_map: dict | None = None) -> Path:
     except ImportError:
         raise DatasetError("writing zarr stores needs zarr: pip install 'cdp[import]'") from None
     out = Path(out)
-    if out.exists() or out.is_symlink():  # a dangling link too: renaming the store onto it would drop the link
+    if out.is_symlink():  # dangling or not: renaming the store onto it would drop the link
+        raise DatasetError(f"{out} is a symbolic link; cdp writes a zarr store only where nothing is")
+    if out.exists():
         raise DatasetError(f"{out} exists; cdp writes a zarr store only where nothing is")
     key_map = dict(key_map or {})
     names = {}
